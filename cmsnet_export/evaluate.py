@@ -1,0 +1,83 @@
+"""Reference vs artefact on the same frames: metrics overall, per class and per condition.
+
+All predictors see exactly the same frames in the same order, so pixel agreement between them
+is measured on identical inputs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .data.kamino import Frame
+from .metrics import HEADLINE_CLASSES, ConfusionMatrix, Scores, scores
+from .progress import progress_bar
+from .runtimes import Predictor
+
+
+@dataclass
+class Evaluation:
+    """One predictor's scores on a set of frames."""
+
+    overall: Scores
+    per_condition: dict[str, Scores]
+    frames: int
+    agreement: float | None = None  # pixel agreement with the first predictor
+    predictions: list[np.ndarray] = field(default_factory=list, repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            **self.overall.to_dict(),
+            "frames": self.frames,
+            "per_condition": {k: v.to_dict() for k, v in self.per_condition.items()},
+        }
+
+
+def evaluate(
+    predictors: Mapping[str, Predictor],
+    frames: Sequence[Frame],
+    images: np.ndarray,
+    labels: np.ndarray,
+    class_names: Sequence[str],
+    headline: Sequence[str] = HEADLINE_CLASSES,
+    keep_predictions: int = 0,
+    description: str = "evaluating",
+) -> dict[str, Evaluation]:
+    """Score every predictor frame by frame; the first predictor is the reference for agreement."""
+    k = len(class_names)
+    names = list(predictors)
+    overall = {n: ConfusionMatrix(k) for n in names}
+    by_tag: dict[str, dict[str, ConfusionMatrix]] = {n: {} for n in names}
+    agree = dict.fromkeys(names, 0)
+    kept: dict[str, list[np.ndarray]] = {n: [] for n in names}
+    with progress_bar() as bar:
+        task = bar.add_task(description, total=len(images), info="")
+        for i, frame in enumerate(frames):
+            first: np.ndarray | None = None
+            for n in names:
+                pred = predictors[n](images[i : i + 1])[0]
+                overall[n].update(labels[i], pred)
+                for tag in frame.tags:
+                    by_tag[n].setdefault(tag, ConfusionMatrix(k)).update(labels[i], pred)
+                if first is None:
+                    first = pred
+                agree[n] += int((pred == first).sum())
+                if i < keep_predictions:
+                    kept[n].append(pred.astype(np.uint8))
+            bar.advance(task)
+    pixels = max(1, int(labels[: len(frames)].size))
+    return {
+        n: Evaluation(
+            overall=scores(overall[n], class_names, headline),
+            per_condition={
+                t: scores(cm, class_names, headline) for t, cm in sorted(by_tag[n].items())
+            },
+            frames=len(frames),
+            agreement=agree[n] / pixels,
+            predictions=kept[n],
+        )
+        for n in names
+    }

@@ -1,0 +1,83 @@
+"""``cmsnet-export eval``: a checkpoint or an ONNX file on a split of a Kamino tree."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from .data.kamino import load_frames
+from .data.labelme import CLASSES
+from .data.sample import resolve_data
+from .errors import CmsnetError
+from .evaluate import evaluate
+from .runtimes import OrtPredictor, Predictor, TorchPredictor
+
+
+def _predictor(
+    model: Path, size: tuple[int, int] | None
+) -> tuple[Predictor, tuple[int, int], list[str]]:
+    if not model.is_file():
+        raise CmsnetError("model file not found", model)
+    if model.suffix == ".onnx":
+        predictor = OrtPredictor(model)
+        shape = predictor.session.get_inputs()[0].shape
+        dims = shape[1:3] if predictor.uint8_input else shape[2:4]
+        if size is None:
+            if not all(isinstance(d, int) for d in dims):
+                raise CmsnetError("the graph has no static input size; give --input HxW", model)
+            size = (int(dims[0]), int(dims[1]))
+        return predictor, size, list(CLASSES)
+    from .checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(model)
+    return TorchPredictor(ckpt.model), size or tuple(ckpt.config.input_size), ckpt.class_names  # type: ignore[return-value]
+
+
+def evaluate_model(
+    model: Path,
+    data_root: Path | None,
+    split: str,
+    limit: int | None,
+    size: tuple[int, int] | None,
+    strict: bool,
+    log: Callable[[str], None],
+) -> dict[str, Any]:
+    predictor, size, classes = _predictor(model, size)
+    data = resolve_data(data_root, strict=strict)
+    frames, images, labels = load_frames(data.split(split)[:limit], size, strict=strict, warn=log)
+    result = evaluate({"model": predictor}, frames, images, labels, classes)["model"]
+    return {
+        "model": str(model),
+        "data": data.source,
+        "split": split,
+        "input_size": list(size),
+        **result.to_dict(),
+    }
+
+
+def print_evaluation(result: dict[str, Any], console: Console) -> None:
+    def pct(v: float | None) -> str:
+        return "absent" if v is None else f"{100 * v:.2f}"
+
+    table = Table(
+        title=f"{result['model']} on {result['data']} ({result['split']}, {result['frames']} frames)"
+    )
+    for col in ("class", "IoU %", "acc %", "pixels"):
+        table.add_column(col)
+    for name, s in result["per_class"].items():
+        table.add_row(name, pct(s["iou"]), pct(s["acc"]), f"{s['pixels']:,}")
+    console.print(table)
+    cond = Table(title="per condition")
+    for col in ("condition", "frames", "mIoU %", "headline mIoU %", "Pacc %"):
+        cond.add_column(col)
+    for tag, s in result["per_condition"].items():
+        cond.add_row(tag, "", pct(s["miou"]), pct(s["miou_headline"]), pct(s["pacc"]))
+    console.print(cond)
+    console.print(
+        f"mIoU {pct(result['miou'])} %, headline mIoU {pct(result['miou_headline'])} %, "
+        f"FWIoU {pct(result['fwiou'])} %, Pacc {pct(result['pacc'])} %, mCPacc {pct(result['mcpacc'])} %"
+    )

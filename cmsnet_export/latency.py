@@ -1,0 +1,99 @@
+"""The timing harness: warm-up, interleaved runs, and the thesis's statistics.
+
+Reference and artefact are timed in the same loop, alternating which goes first, so drift of this
+noisy machine (other processes, turbo, thermal) hits both alike; the ratio of their means is what
+the report calls speedup.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import resource
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+
+from .progress import progress_bar
+
+Runner = Callable[[np.ndarray], object]
+
+
+def stats(
+    times_ms: list[float] | np.ndarray, batch: int, runtime: str, threads: int
+) -> dict[str, Any]:
+    t = np.asarray(times_ms, dtype=np.float64)
+    mean = float(t.mean())
+    std = float(t.std(ddof=1)) if len(t) > 1 else 0.0
+    return {
+        "runtime": runtime,
+        "threads": threads,
+        "batch": batch,
+        "iterations": len(t),
+        "mean_ms": mean,
+        "std_ms": std,
+        "std_pct": 100 * std / mean if mean else 0.0,
+        "min_ms": float(t.min()),
+        "p50_ms": float(np.percentile(t, 50)),
+        "p90_ms": float(np.percentile(t, 90)),
+        "p99_ms": float(np.percentile(t, 99)),
+        "max_ms": float(t.max()),
+        "fps": 1000.0 * batch / mean if mean else 0.0,
+        "samples_ms": [round(float(x), 3) for x in t],
+    }
+
+
+def time_interleaved(
+    runners: Mapping[str, tuple[Runner, str]],
+    inputs: Mapping[str, np.ndarray],
+    batch: int,
+    iterations: int,
+    warmup: int,
+    threads: int,
+) -> dict[str, dict[str, Any]]:
+    """Time every runner on its prepared input, alternating their order each iteration.
+
+    ``runners`` maps a name to (callable, runtime name); ``inputs`` holds each runner's batch,
+    already in its own layout, so only inference is timed.
+    """
+    names = list(runners)
+    samples: dict[str, list[float]] = {n: [] for n in names}
+    for _ in range(warmup):
+        for n in names:
+            runners[n][0](inputs[n])
+    with progress_bar() as bar:
+        task = bar.add_task(f"timing batch {batch}", total=iterations, info=", ".join(names))
+        for i in range(iterations):
+            order = names if i % 2 == 0 else names[::-1]
+            for n in order:
+                start = time.perf_counter()
+                runners[n][0](inputs[n])
+                samples[n].append((time.perf_counter() - start) * 1000)
+            bar.advance(task)
+    return {n: stats(samples[n], batch, runners[n][1], threads) for n in names}
+
+
+def rss_mb() -> float:
+    """Current resident set size (Linux /proc), in MiB."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except OSError:
+        return 0.0
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()

@@ -1,0 +1,160 @@
+"""The recipe: a typed schema, YAML loading with file/key-path errors, and a JSON Schema.
+
+Steps are written as one-key mappings (``- fuse_bn: {}``) and run in the order written; the
+loader checks that torch-level steps precede the single ``export`` and ONNX-level steps follow it.
+Relative paths are resolved against the recipe file's folder, and the recipe name becomes the
+output folder's name, so it may not contain path separators.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
+
+from .config_io import format_validation_error, read_yaml, validate
+from .errors import RecipeError
+from .steps import STEPS
+from .steps.base import StepConfig
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ModelRef(_Strict):
+    checkpoint: Path
+    arrangement: str | None = Field(None, description="expected arrangement, e.g. CM3; checked")
+    allow_legacy_checkpoint: bool = Field(
+        False, description="read a .pt/.pth with torch.load(weights_only=True)"
+    )
+
+
+class DataRef(_Strict):
+    root: Path | None = Field(None, description="Kamino root; none = built-in generated sample")
+    eval_split: str = "test"
+    eval_frames: int | None = Field(None, ge=1, description="use at most this many eval frames")
+    strict: bool = Field(False, description="a corrupt frame is an error instead of a warning")
+    sample_frames: int = Field(120, ge=1, description="frames of the built-in sample")
+    sample_seed: int = Field(1, description="1: not the seed the shipped checkpoints trained on")
+
+
+class LatencyConfig(_Strict):
+    iterations: int = Field(500, ge=1)
+    warmup: int = Field(20, ge=0)
+    batches: list[int] = Field(default_factory=lambda: [1, 4], min_length=1)
+    threads: int = Field(2, ge=1)
+    providers: list[str] | None = Field(None, description="ONNX Runtime execution providers")
+
+
+class ReportConfig(_Strict):
+    latency: LatencyConfig = LatencyConfig()
+    examples: int = Field(4, ge=0, description="example frames in report.html")
+
+
+class Step(_Strict):
+    name: str
+    config: StepConfig
+
+
+class Recipe(_Strict):
+    name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", max_length=100)
+    description: str = ""
+    model: ModelRef
+    data: DataRef = DataRef()
+    steps: list[Step]
+    report: ReportConfig = ReportConfig()
+    seed: int = 0
+
+
+def _parse_steps(raw: Any, path: Path) -> list[Step]:
+    if not isinstance(raw, list) or not raw:
+        raise RecipeError("steps: expected a non-empty list of steps", path)
+    steps: list[Step] = []
+    for i, item in enumerate(raw):
+        where = f"steps.{i}"
+        if not isinstance(item, dict) or len(item) != 1:
+            raise RecipeError(
+                f"{where}: expected a one-key mapping such as '- fuse_bn: {{}}'", path
+            )
+        ((name, body),) = item.items()
+        if name not in STEPS:
+            raise RecipeError(
+                f"{where}: unknown step {name!r}; known steps: {', '.join(STEPS)}", path
+            )
+        try:
+            config = STEPS[name].config.model_validate(body or {})
+        except ValidationError as exc:
+            detail = format_validation_error(exc).replace("; ", f"; {where}.{name}.")
+            raise RecipeError(f"{where}.{name}.{detail}", path) from None
+        steps.append(Step(name=name, config=config))
+    _check_order(steps, path)
+    return steps
+
+
+def _check_order(steps: list[Step], path: Path) -> None:
+    exports = [i for i, s in enumerate(steps) if s.name == "export"]
+    if len(exports) != 1:
+        raise RecipeError(f"steps: exactly one 'export' step is needed, found {len(exports)}", path)
+    (at,) = exports
+    for i, step in enumerate(steps):
+        level = STEPS[step.name].level
+        if level == "torch" and i > at:
+            raise RecipeError(
+                f"steps.{i}: '{step.name}' works on the PyTorch model and must come before 'export'",
+                path,
+            )
+        if level == "onnx" and i < at:
+            raise RecipeError(
+                f"steps.{i}: '{step.name}' works on the ONNX graph and must come after 'export'",
+                path,
+            )
+
+
+def _resolve(value: Path | None, base: Path) -> Path | None:
+    if value is None or value.is_absolute():
+        return value
+    return (base / value).resolve()
+
+
+def load_recipe(path: str | Path) -> tuple[Recipe, str]:
+    """Load and validate a recipe; returns it (paths resolved) and the file's sha256."""
+    path = Path(path)
+    raw = read_yaml(path)
+    if not isinstance(raw, dict):
+        raw = validate(raw, Recipe, path)  # raises the right message for empty/non-mapping files
+    steps = _parse_steps(raw.get("steps"), path)
+    recipe = validate({**raw, "steps": []}, Recipe, path).model_copy(update={"steps": steps})
+    base = path.resolve().parent
+    recipe.model.checkpoint = _resolve(recipe.model.checkpoint, base)  # type: ignore[assignment]
+    recipe.data.root = _resolve(recipe.data.root, base)
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    return recipe, digest
+
+
+def recipe_as_dict(recipe: Recipe) -> dict[str, Any]:
+    """The recipe as resolved, steps back in their one-key YAML form."""
+    out = recipe.model_dump(mode="json", exclude={"steps"})
+    out["steps"] = [{s.name: s.config.model_dump(mode="json")} for s in recipe.steps]
+    return out
+
+
+def json_schema() -> dict[str, Any]:
+    """A JSON Schema of recipes for editors (steps as a union of one-key objects)."""
+    items = [
+        create_model(
+            f"{name}_step", __config__=ConfigDict(extra="forbid"), **{name: (spec.config, ...)}
+        )
+        for name, spec in STEPS.items()
+    ]
+    union: Any = items[0]
+    for item in items[1:]:
+        union = union | item
+    schema_model = create_model(
+        "Recipe",
+        __base__=Recipe,
+        steps=(list[union], ...),  # type: ignore[valid-type]
+    )
+    return schema_model.model_json_schema()

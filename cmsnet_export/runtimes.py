@@ -1,0 +1,126 @@
+"""One small interface over the runtimes an artefact or a reference model runs in.
+
+A predictor takes camera frames (N×H×W×3 uint8 RGB) and returns labels (N×H×W int64) at the frame
+size, whatever the model's own input layout and output kind (probabilities, logits, labels, at full
+or 1/OS resolution), so evaluation and agreement checks treat every variant alike.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .data.kamino import normalise_batch
+from .errors import CmsnetError
+
+
+class Predictor(Protocol):
+    name: str
+
+    def __call__(self, frames: np.ndarray) -> np.ndarray: ...
+
+
+def to_labels(output: np.ndarray | torch.Tensor, size: tuple[int, int]) -> np.ndarray:
+    """Labels at ``size`` from probabilities/logits (N×C×h×w) or labels (N×h×w)."""
+    out = torch.as_tensor(np.asarray(output)) if not isinstance(output, torch.Tensor) else output
+    if out.ndim == 4:
+        if tuple(out.shape[-2:]) != tuple(size):
+            out = F.interpolate(out.float(), size=size, mode="bilinear", align_corners=False)
+        return out.argmax(dim=1).numpy().astype(np.int64)
+    if out.ndim == 3:
+        if tuple(out.shape[-2:]) != tuple(size):
+            out = F.interpolate(out[:, None].float(), size=size, mode="nearest")[:, 0]
+        return out.numpy().astype(np.int64)
+    raise CmsnetError(f"cannot read labels from an output of shape {tuple(out.shape)}")
+
+
+class TorchPredictor:
+    """A PyTorch module in eval mode, fed normalised NCHW float32."""
+
+    def __init__(self, model: torch.nn.Module, name: str = "pytorch", threads: int | None = None):
+        self.model = model.eval()
+        self.name = name
+        if threads:
+            torch.set_num_threads(threads)
+
+    def raw(self, batch: np.ndarray) -> torch.Tensor:
+        with torch.inference_mode():
+            return self.model(torch.from_numpy(batch))
+
+    def prepare(self, frames: np.ndarray) -> np.ndarray:
+        return normalise_batch(frames)
+
+    def __call__(self, frames: np.ndarray) -> np.ndarray:
+        return to_labels(self.raw(self.prepare(frames)), frames.shape[1:3])
+
+
+def ort_providers(requested: list[str] | None = None) -> list[str]:
+    """Execution providers to use: the requested ones that are present, CPU last as fallback."""
+    import onnxruntime as ort
+
+    available = ort.get_available_providers()
+    if not requested:
+        return ["CPUExecutionProvider"]
+    missing = [p for p in requested if p not in available]
+    if missing:
+        raise CmsnetError(
+            f"execution providers {missing} are not available here (available: {available})"
+        )
+    return [
+        *requested,
+        *(["CPUExecutionProvider"] if "CPUExecutionProvider" not in requested else []),
+    ]
+
+
+class OrtPredictor:
+    """An ONNX file in ONNX Runtime; input layout (float NCHW or uint8 NHWC) read from the graph."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        threads: int = 2,
+        providers: list[str] | None = None,
+        name: str = "onnxruntime",
+    ) -> None:
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        try:
+            self.session = ort.InferenceSession(
+                str(path), options, providers=ort_providers(providers)
+            )
+        except Exception as exc:  # onnxruntime raises its own untyped errors for bad graphs
+            raise CmsnetError(f"ONNX Runtime cannot load the model: {exc}", path) from None
+        self.name = name
+        self.threads = threads
+        inp = self.session.get_inputs()[0]
+        self.input_name = inp.name
+        self.uint8_input = inp.type == "tensor(uint8)"
+        self.batch_dim = inp.shape[0]
+
+    def prepare(self, frames: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(frames) if self.uint8_input else normalise_batch(frames)
+
+    def raw(self, batch: np.ndarray) -> np.ndarray:
+        return self.session.run(None, {self.input_name: batch})[0]
+
+    def __call__(self, frames: np.ndarray) -> np.ndarray:
+        if self.batch_dim == 1 and len(frames) > 1:
+            # static-shape graphs (what TensorRT prefers) take one frame at a time
+            return np.concatenate([self(frames[i : i + 1]) for i in range(len(frames))])
+        return to_labels(self.raw(self.prepare(frames)), frames.shape[1:3])
+
+
+def run_batched(
+    predict: Callable[[np.ndarray], np.ndarray], frames: np.ndarray, batch: int = 1
+) -> np.ndarray:
+    """Predict frames in batches (bounded memory for full-resolution softmax outputs)."""
+    return np.concatenate([predict(frames[i : i + batch]) for i in range(0, len(frames), batch)])

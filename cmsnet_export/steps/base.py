@@ -1,0 +1,59 @@
+"""What every recipe step sees and returns.
+
+A step is one module with a typed ``Config`` (pydantic, unknown keys forbidden) and an
+``apply(config, ctx) -> StepResult`` function. Torch-level steps change ``ctx.model`` in place;
+the export step writes the first ONNX file; ONNX-level steps read ``ctx.onnx_path`` and write a
+new file in ``ctx.workdir``, then point ``ctx.onnx_path`` at it. Steps never import each other:
+the pipeline alone knows their order.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict
+
+from ..data.kamino import Frame, KaminoSet
+from ..models.cmsnet import CMSNet
+
+Level = Literal["torch", "export", "onnx"]
+
+
+class StepConfig(BaseModel):
+    """Base of every step's config: unknown keys are errors."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+@dataclass
+class StepResult:
+    """What a step changed (one line for the report) and the checks it ran (numbers)."""
+
+    summary: str
+    checks: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class StepContext:
+    """The state a recipe carries from step to step."""
+
+    model: CMSNet
+    reference: CMSNet
+    class_names: list[str]
+    input_size: tuple[int, int]
+    workdir: Path
+    data: KaminoSet
+    eval_frames: list[Frame]
+    load: Callable[[Sequence[Frame]], tuple[list[Frame], np.ndarray, np.ndarray]]
+    seed: int = 0
+    threads: int = 2
+    log: Callable[[str], None] = print
+    onnx_path: Path | None = None
+    float_onnx_path: Path | None = None
+    notes: list[str] = field(default_factory=list)
+    extra_files: dict[str, Path] = field(default_factory=dict)
+    precision: str = "fp32"

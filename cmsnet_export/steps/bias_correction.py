@@ -1,0 +1,181 @@
+"""Empirical bias correction (Nagel et al. 2019, §4.2) of convolutions before int8 quantization.
+
+Rounding a conv's weights is not zero-mean per output channel: ε = (Ŵ − W) ∗ x has a non-zero
+expectation, which shifts that channel's output by a constant, and the shifts add up layer after
+layer (depthwise convs with few weights per channel suffer most). Measuring E[ε] on the
+calibration frames and subtracting it from the bias removes that systematic part of the error for
+free at inference time. Ŵ is fake-quantized exactly as onnxruntime's QDQ quantizer stores it
+(int8, symmetric → [−127, 127], per output channel or per tensor), and x is the conv's float
+input, so each correction is measured independently of the others.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+import torch.nn.functional as F
+from onnx import numpy_helper
+
+from .calibration import FrameReader
+
+
+def fake_quantize(
+    weight: np.ndarray, per_channel: bool = True, symmetric: bool = True, axis: int = 0
+) -> np.ndarray:
+    """Quantize → dequantize ``weight`` to int8 the way onnxruntime does for QDQ weights."""
+    w = weight.astype(np.float64)
+    if per_channel:
+        axes = tuple(a for a in range(w.ndim) if a != axis)
+        lo = np.minimum(w.min(axis=axes, keepdims=True), 0.0)
+        hi = np.maximum(w.max(axis=axes, keepdims=True), 0.0)
+    else:
+        lo = np.minimum(w.min(), 0.0)
+        hi = np.maximum(w.max(), 0.0)
+    if symmetric:
+        absmax = np.maximum(np.abs(lo), np.abs(hi))
+        scale = absmax * 2 / 254.0
+        zero = np.zeros_like(scale)
+        qmin, qmax = -127, 127
+    else:
+        scale = (hi - lo) / 255.0
+        qmin, qmax = -128, 127
+        zero = np.round(qmin - lo / np.where(scale > 0, scale, 1.0))
+    safe = np.where(scale > 0, scale, 1.0)
+    q = np.clip(np.round(w / safe) + zero, qmin, qmax)
+    return ((q - zero) * safe).astype(weight.dtype)
+
+
+def _attr(node: onnx.NodeProto, name: str, default):
+    for a in node.attribute:
+        if a.name == name:
+            return onnx.helper.get_attribute_value(a)
+    return default
+
+
+def _conv_delta(x: np.ndarray, delta: np.ndarray, node: onnx.NodeProto) -> np.ndarray | None:
+    """Per-output-channel mean of conv(x, ΔW) (no bias), or None for unsupported attributes."""
+    if _attr(node, "auto_pad", b"NOTSET") not in (b"NOTSET", "NOTSET") or x.ndim != 4:
+        return None
+    pads = list(_attr(node, "pads", [0, 0, 0, 0]))
+    strides = list(_attr(node, "strides", [1, 1]))
+    dilations = list(_attr(node, "dilations", [1, 1]))
+    group = int(_attr(node, "group", 1))
+    xt = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+    # ONNX pads are (top, left, bottom, right); F.pad wants (left, right, top, bottom)
+    xt = F.pad(xt, (pads[1], pads[3], pads[0], pads[2]))
+    with torch.inference_mode():
+        out = F.conv2d(
+            xt,
+            torch.from_numpy(delta.astype(np.float32)),
+            stride=strides,
+            dilation=dilations,
+            groups=group,
+        )
+    return out.mean(dim=(0, 2, 3)).double().numpy()
+
+
+def measure_bias_corrections(
+    model: onnx.ModelProto,
+    reader: FrameReader,
+    nodes: Iterable[str],
+    per_channel: bool = True,
+    symmetric: bool = True,
+    threads: int = 2,
+) -> dict[str, np.ndarray]:
+    """E[(Ŵ − W) ∗ x] per output channel for each named Conv, over the reader's frames.
+
+    The conv inputs are read from an ONNX Runtime run of the float graph with those inputs
+    added as graph outputs, one frame at a time (bounded memory at full resolution).
+    """
+    wanted = set(nodes)
+    inits = {i.name: i for i in model.graph.initializer}
+    convs = [
+        n
+        for n in model.graph.node
+        if n.op_type == "Conv" and n.name in wanted and len(n.input) > 1 and n.input[1] in inits
+    ]
+    if not convs:
+        return {}
+    augmented = onnx.ModelProto()
+    augmented.CopyFrom(model)
+    existing = {o.name for o in augmented.graph.output}
+    taps = []
+    for conv in convs:
+        name = conv.input[0]
+        if name not in existing and name not in taps:
+            taps.append(name)
+    typed = {v.name: v for v in (*augmented.graph.value_info, *augmented.graph.input)}
+    for name in taps:
+        info = typed.get(name)
+        augmented.graph.output.append(
+            info if info is not None else onnx.helper.make_empty_tensor_value_info(name)
+        )
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    session = ort.InferenceSession(
+        augmented.SerializeToString(), options, providers=["CPUExecutionProvider"]
+    )
+    output_names = [o.name for o in session.get_outputs()]
+    deltas = {}
+    for conv in convs:
+        w = numpy_helper.to_array(inits[conv.input[1]])
+        deltas[conv.name] = fake_quantize(w, per_channel, symmetric) - w
+    sums: dict[str, np.ndarray] = {}
+    count = 0
+    reader.rewind()
+    for feed in reader:
+        values = dict(zip(output_names, session.run(None, feed), strict=True))
+        for conv in convs:
+            mean = _conv_delta(values[conv.input[0]], deltas[conv.name], conv)
+            if mean is not None:
+                sums[conv.name] = sums.get(conv.name, 0.0) + mean
+        count += 1
+    reader.rewind()
+    return {name: total / max(count, 1) for name, total in sums.items()}
+
+
+def apply_bias_corrections(
+    model: onnx.ModelProto, corrections: dict[str, np.ndarray], skip: Iterable[str] = ()
+) -> onnx.ModelProto:
+    """A copy of ``model`` with bias ← bias − E[ε] for every corrected conv not in ``skip``.
+
+    Convs kept in float (excluded from quantization) must keep their original bias: their
+    weights are not rounded, so a correction would add the very error it was meant to cancel.
+    """
+    out = onnx.ModelProto()
+    out.CopyFrom(model)
+    skipped = set(skip)
+    inits = {i.name: i for i in out.graph.initializer}
+    uses: dict[str, int] = {}
+    for node in out.graph.node:
+        for name in node.input:
+            uses[name] = uses.get(name, 0) + 1
+    for node in out.graph.node:
+        if node.op_type != "Conv" or node.name not in corrections or node.name in skipped:
+            continue
+        shift = corrections[node.name]
+        if len(node.input) > 2 and node.input[2] and uses.get(node.input[2]) == 1:
+            bias_init = inits[node.input[2]]
+            bias = numpy_helper.to_array(bias_init).astype(np.float64)
+            bias_init.CopyFrom(
+                numpy_helper.from_array((bias - shift).astype(np.float32), bias_init.name)
+            )
+        else:  # no bias, or one shared with another conv: give this conv its own
+            old = (
+                numpy_helper.to_array(inits[node.input[2]]).astype(np.float64)
+                if len(node.input) > 2 and node.input[2] in inits
+                else 0.0
+            )
+            name = f"{node.name}/bias_corrected"
+            out.graph.initializer.append(
+                numpy_helper.from_array((old - shift).astype(np.float32), name)
+            )
+            while len(node.input) < 3:
+                node.input.append("")
+            node.input[2] = name
+    return out

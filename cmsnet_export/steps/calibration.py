@@ -1,0 +1,200 @@
+"""Calibration frames for static quantization: which frames, and how they reach ONNX Runtime.
+
+Calibration sets the int8 ranges of every activation, so the frames must look like what the
+network will see in the field (every condition, not 32 sunny frames) and must never be frames the
+accuracy is later measured on, or the reported int8 drop is optimistic. Selection is therefore
+stratified over the Kamino tags, seeded, and refused outright when it would touch the eval frames.
+"""
+
+from __future__ import annotations
+
+import random
+from collections import Counter
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
+import onnx
+from onnxruntime.quantization import CalibrationDataReader
+from pydantic import Field
+
+from ..data.kamino import Frame, normalise_batch
+from ..errors import RecipeError
+from .base import StepConfig
+
+#: The tags calibration is balanced over (conditions, then the rarer appearance tags).
+STRATA: tuple[str, ...] = ("day", "evening", "night", "rain", "dusty", "unpaved")
+#: Stratum of frames that carry none of :data:`STRATA` (e.g. paved/off-road frames of an
+#: unknown condition), so they can still be drawn rather than silently never used.
+OTHER = "other"
+
+
+class CalibrationConfig(StepConfig):
+    frames: int = Field(32, ge=1, description="how many calibration frames to use")
+    split: str = Field("train", description="split to draw them from (never the eval split)")
+    stratify: Literal["condition", "none"] = Field(
+        "condition", description="condition: equal share per day/evening/night/rain/dusty/unpaved"
+    )
+    seed: int = 0
+    method: Literal["minmax", "entropy", "percentile"] = "minmax"
+    percentile: float = Field(
+        99.999, gt=0.0, le=100.0, description="kept range for method: percentile"
+    )
+
+
+def _key(frame: Frame) -> str:
+    """Frames are identified by their root-relative path: two Frame objects for one file are the
+    same frame even if they came from different scans."""
+    rel = getattr(frame, "rel", None)
+    return str(rel) if rel else str(frame.path)
+
+
+def select_calibration_frames(
+    frames: Sequence[Frame], eval_frames: Sequence[Frame], config: CalibrationConfig
+) -> list[Frame]:
+    """The calibration frames: of ``config.split``, disjoint from ``eval_frames``, stratified.
+
+    With ``stratify: condition`` every tag of :data:`STRATA` present among the candidates gets an
+    equal share: the tags are visited round-robin (in :data:`STRATA` order) and each visit takes
+    the next not-yet-chosen frame of that tag from a seeded shuffle of the tag's frames, so a rare
+    tag (night, rain) is not drowned by the abundant day frames and no frame is taken twice
+    (a dusty day frame counts for both tags but is used once). Fewer candidates than requested
+    gives all of them. The order is deterministic for a seed.
+
+    Leakage is an error, not something to filter quietly: a calibration split equal to the eval
+    split, or a candidate frame that is also an eval frame (the same file under two splits),
+    means the recipe's data is not what its author thinks.
+    """
+    eval_splits = sorted({f.split for f in eval_frames})
+    if config.split in eval_splits:
+        raise RecipeError(
+            f"quantize.calibration.split is {config.split!r}, the split the accuracy is "
+            "measured on; calibrating on eval frames makes the int8 drop look better than it is"
+        )
+    candidates = [f for f in frames if f.split == config.split]
+    if not candidates:
+        available = sorted({f.split for f in frames})
+        raise RecipeError(
+            f"quantize.calibration: split {config.split!r} has no frames to calibrate on "
+            f"(splits present: {', '.join(available) or 'none'})"
+        )
+    eval_keys = {_key(f) for f in eval_frames}
+    leaked = sorted({_key(f) for f in candidates} & eval_keys)
+    if leaked:
+        shown = ", ".join(leaked[:5]) + (" …" if len(leaked) > 5 else "")
+        raise RecipeError(
+            f"quantize.calibration: {len(leaked)} frame(s) of split {config.split!r} are also "
+            f"eval frames ({shown}); calibration and evaluation must be disjoint"
+        )
+    # one entry per file even if the list repeats a frame
+    unique: dict[str, Frame] = {}
+    for f in candidates:
+        unique.setdefault(_key(f), f)
+    candidates = [unique[k] for k in sorted(unique)]
+    rng = random.Random(config.seed)
+    if config.stratify == "none":
+        order = list(candidates)
+        rng.shuffle(order)
+        return order[: config.frames]
+
+    groups: dict[str, list[Frame]] = {}
+    for tag in (*STRATA, OTHER):
+        members = [
+            f
+            for f in candidates
+            if (tag in f.tags if tag != OTHER else not set(f.tags) & set(STRATA))
+        ]
+        if members:
+            rng.shuffle(members)
+            groups[tag] = members
+    chosen: list[Frame] = []
+    taken: set[str] = set()
+    cursor = dict.fromkeys(groups, 0)
+    target = min(config.frames, len(candidates))
+    while len(chosen) < target:
+        progressed = False
+        for tag, members in groups.items():
+            if len(chosen) >= target:
+                break
+            i = cursor[tag]
+            while i < len(members) and _key(members[i]) in taken:
+                i += 1
+            if i < len(members):
+                chosen.append(members[i])
+                taken.add(_key(members[i]))
+                i += 1
+                progressed = True
+            cursor[tag] = i
+        if not progressed:  # pragma: no cover - every candidate is in some group
+            break
+    return chosen
+
+
+def tag_counts(frames: Sequence[Frame]) -> dict[str, int]:
+    """How many of ``frames`` carry each tag (a frame counts once per tag it has)."""
+    return dict(sorted(Counter(t for f in frames for t in f.tags).items()))
+
+
+class FrameReader(CalibrationDataReader):
+    """Feeds camera frames to ONNX Runtime one at a time, in the graph's own input format.
+
+    One frame per batch because the exported graphs usually have a static batch of 1 (what
+    TensorRT prefers). A float input gets the CMSNet normalisation (x/127.5 − 1, NCHW) through
+    :func:`normalise_batch`, the same code evaluation uses; a uint8 input (export with
+    ``input: uint8_nhwc``) gets the frames as they are, since the graph normalises itself.
+    ``rewind`` lets one reader serve calibration, SQNR and bias correction in turn.
+    """
+
+    def __init__(self, model: onnx.ModelProto | str, images: np.ndarray) -> None:
+        graph = model if isinstance(model, onnx.ModelProto) else onnx.load(str(model))
+        inits = {i.name for i in graph.graph.initializer}
+        inputs = [i for i in graph.graph.input if i.name not in inits]
+        if len(inputs) != 1:
+            raise RecipeError(f"quantize: expected a graph with one input, found {len(inputs)}")
+        inp = inputs[0]
+        self.input_name = inp.name
+        self.uint8_input = inp.type.tensor_type.elem_type == onnx.TensorProto.UINT8
+        if images.ndim != 4 or images.shape[3] != 3 or images.dtype != np.uint8:
+            raise RecipeError(
+                f"calibration images must be N×H×W×3 uint8, got {images.dtype} {images.shape}"
+            )
+        dims = [d.dim_value if d.HasField("dim_value") else None for d in _shape(inp)]
+        hw = (dims[1], dims[2]) if self.uint8_input else (dims[2], dims[3])
+        if all(hw) and tuple(hw) != tuple(images.shape[1:3]):
+            raise RecipeError(
+                f"calibration frames are {images.shape[2]}×{images.shape[1]} but the graph "
+                f"input {self.input_name!r} is {hw[1]}×{hw[0]}"
+            )
+        self.images = images
+        self._next = 0
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def batch(self, i: int) -> dict[str, np.ndarray]:
+        image = self.images[i : i + 1]
+        data = np.ascontiguousarray(image) if self.uint8_input else normalise_batch(image)
+        return {self.input_name: data}
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        if self._next >= len(self.images):
+            return None
+        self._next += 1
+        return self.batch(self._next - 1)
+
+    def rewind(self) -> None:
+        self._next = 0
+
+    def subset(self, start: int, stop: int) -> FrameReader:
+        """A reader over frames ``start:stop`` (one frame at a time bounds per-tensor dumps)."""
+        clone = object.__new__(FrameReader)
+        clone.input_name, clone.uint8_input = self.input_name, self.uint8_input
+        clone.images, clone._next = self.images[start:stop], 0
+        return clone
+
+
+def _shape(value: onnx.ValueInfoProto) -> list[onnx.TensorShapeProto.Dimension]:
+    dims = list(value.type.tensor_type.shape.dim)
+    if len(dims) != 4:
+        raise RecipeError(f"graph input {value.name!r} is not 4-D (NCHW or NHWC images)")
+    return dims

@@ -1,0 +1,112 @@
+"""torch → ONNX: export, simplify with onnxsim, full ``onnx.checker`` pass, deployment I/O.
+
+Static shapes by default (what TensorRT engines prefer); dynamic batch on request. With
+``input: uint8_nhwc`` the x/127.5 − 1 normalisation and the HWC→CHW change live in the graph, so
+the target feeds camera frames as they come; ``labels: uint8`` makes the output 8× smaller.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Literal
+
+import onnx
+import torch
+from pydantic import Field
+from torch import nn
+
+from ..errors import RecipeError
+from ..onnx_graph import io_description, op_counts
+from .base import StepConfig, StepContext, StepResult
+
+
+class ExportConfig(StepConfig):
+    opset: int = Field(17, ge=13, le=21, description="13+ for QDQ consumers such as TensorRT")
+    simplify: bool = True
+    dynamic_batch: bool = False
+    input: Literal["float_nchw", "uint8_nhwc"] = "float_nchw"
+    labels: Literal["int64", "uint8"] = "int64"
+
+
+class DeploymentWrapper(nn.Module):
+    """Folds the camera-side preprocessing and the label dtype into the exported graph."""
+
+    def __init__(self, model: nn.Module, uint8_nhwc: bool, uint8_labels: bool) -> None:
+        super().__init__()
+        self.model = model
+        self.uint8_nhwc = uint8_nhwc
+        self.uint8_labels = uint8_labels
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.uint8_nhwc:
+            x = x.permute(0, 3, 1, 2).float() / 127.5 - 1.0
+        y = self.model(x)
+        return y.to(torch.uint8) if self.uint8_labels and not y.is_floating_point() else y
+
+
+def _set_output_shape(graph: onnx.ModelProto, shape: list[int], dynamic_batch: bool) -> None:
+    """Write the static output dims into the graph (the exporter leaves them symbolic)."""
+    dims = graph.graph.output[0].type.tensor_type.shape.dim
+    for i, (dim, size) in enumerate(zip(dims, shape, strict=True)):
+        if i == 0 and dynamic_batch:
+            dim.dim_param = "batch"
+        else:
+            dim.dim_value = size
+
+
+def apply(config: ExportConfig, ctx: StepContext) -> StepResult:
+    model = ctx.model.eval()
+    output_kind = model.output
+    if config.labels == "uint8" and output_kind != "argmax":
+        raise RecipeError("export.labels: uint8 needs label output (remove: {softmax: argmax})")
+    if config.labels == "uint8" and model.config.num_classes > 256:
+        raise RecipeError("export.labels: uint8 holds at most 256 classes")
+    h, w = ctx.input_size
+    uint8_in = config.input == "uint8_nhwc"
+    dummy = torch.zeros(1, h, w, 3, dtype=torch.uint8) if uint8_in else torch.zeros(1, 3, h, w)
+    wrapper = DeploymentWrapper(model, uint8_in, config.labels == "uint8").eval()
+    output_name = {"softmax": "probabilities", "logits": "logits", "argmax": "labels"}[output_kind]
+    path = ctx.workdir / "model.onnx"
+    dynamic = {"image": {0: "batch"}, output_name: {0: "batch"}} if config.dynamic_batch else None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
+        torch.onnx.export(
+            wrapper,
+            (dummy,),
+            str(path),
+            opset_version=config.opset,
+            input_names=["image"],
+            output_names=[output_name],
+            dynamic_axes=dynamic,
+            do_constant_folding=True,
+            dynamo=False,
+        )
+    graph = onnx.load(str(path))
+    nodes_before = len(graph.graph.node)
+    if config.simplify:
+        import onnxsim
+
+        simplified, ok = onnxsim.simplify(graph)
+        if not ok:
+            raise RecipeError("export: onnxsim could not validate the simplified graph")
+        graph = simplified
+    with torch.no_grad():
+        out_shape = list(wrapper(dummy).shape)
+    _set_output_shape(graph, out_shape, config.dynamic_batch)
+    graph.doc_string = f"CMSNet {model.config.name} exported by cmsnet-export"
+    onnx.save(graph, str(path))
+    onnx.checker.check_model(str(path), full_check=True)
+    ctx.onnx_path = path
+    ctx.float_onnx_path = path
+    io = io_description(graph)
+    return StepResult(
+        summary=f"exported opset {config.opset}, {len(graph.graph.node)} nodes"
+        + (f" (onnxsim: {nodes_before} → {len(graph.graph.node)})" if config.simplify else ""),
+        checks={
+            "nodes_before_simplify": nodes_before,
+            "nodes": len(graph.graph.node),
+            "ops": op_counts(graph),
+            "checker": "onnx.checker full_check passed",
+            **io,
+        },
+    )

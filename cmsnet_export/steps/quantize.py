@@ -1,0 +1,831 @@
+"""Static int8 QDQ quantization with onnxruntime, per-target presets and an accuracy budget.
+
+The float graph is pre-processed (shape inference, basic fusions), optionally equalized (CLE)
+and bias-corrected, calibrated once on stratified train frames, then quantized in QDQ format.
+QDQ rather than QOperator because every consumer reads it: onnxruntime fuses it into int8
+kernels, TensorRT and OpenVINO take explicit Q/DQ as their quantization recipe. What the targets
+need differs, hence presets:
+
+- ``onnxruntime``: int8 weights stored as int8 initializers (the file shrinks ~4×), per-channel,
+  onnxruntime's own defaults otherwise (asymmetric activations).
+- ``tensorrt``: symmetric int8 activations and weights (TensorRT rejects non-zero zero points),
+  one Q→DQ pair per consumer, weights kept in float behind their own Q→DQ pair, Q/DQ on the
+  residual Add inputs, nothing quantized at the Softmax/ArgMax, opset ≥ 13 (per-channel DQ).
+- ``openvino``: QDQ with symmetric int8 weights (what its int8 kernels use).
+
+With ``accuracy`` set, the int8 graph is scored against the float ONNX graph (not the PyTorch
+reference: the question is what quantization itself cost) on the eval frames; while the mIoU
+drop exceeds the budget, the most sensitive nodes are kept in float, a batch at a time, and the
+step fails with the numbers if ``max_excluded`` nodes are not enough.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import math
+import re
+import shutil
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import onnx
+from onnx import numpy_helper
+from onnxruntime.quantization import (
+    CalibrationMethod,
+    QuantFormat,
+    QuantType,
+    create_calibrator,
+    quantize_static,
+)
+from onnxruntime.quantization import qdq_loss_debug as qdq_debug
+from onnxruntime.quantization.registry import QDQRegistry, QLinearOpsRegistry
+from onnxruntime.quantization.shape_inference import quant_pre_process
+from pydantic import Field, field_validator, model_validator
+
+from ..errors import RecipeError
+from ..metrics import HEADLINE_CLASSES, ConfusionMatrix, scores
+from ..runtimes import OrtPredictor
+from .base import StepConfig, StepContext, StepResult
+from .bias_correction import apply_bias_corrections, fake_quantize, measure_bias_corrections
+from .calibration import CalibrationConfig, FrameReader, select_calibration_frames, tag_counts
+from .equalize import equalize as cross_layer_equalize
+
+#: Calibration frames the per-tensor SQNR is measured on. Every intermediate tensor of both
+#: graphs is held for one frame at a time (several GB at 483×769), so a few frames suffice.
+SQNR_FRAMES = 2
+#: Ops never quantized for TensorRT: its QDQ Softmax must be symmetric (onnxruntime's is not)
+#: and ArgMax outputs indices; both stay in float/int.
+TENSORRT_FLOAT_OPS = frozenset({"Softmax", "ArgMax"})
+#: onnxruntime's registered QDQ/QLinear ops: what ``quantize_static`` quantizes by default.
+DEFAULT_OPS = sorted(set(QLinearOpsRegistry) | set(QDQRegistry))
+#: Node kinds that carry weights (their weight SQNR counts in the sensitivity ranking).
+WEIGHTED_OPS = frozenset({"Conv", "ConvTranspose", "Gemm", "MatMul"})
+_METHODS = {
+    "minmax": CalibrationMethod.MinMax,
+    "entropy": CalibrationMethod.Entropy,
+    "percentile": CalibrationMethod.Percentile,
+}
+
+
+class AccuracyConfig(StepConfig):
+    max_miou_drop: float = Field(
+        ge=0.0, description="allowed mIoU drop vs the float ONNX, in percentage points"
+    )
+    max_excluded: int = Field(20, ge=0, description="most nodes kept in float before giving up")
+    frames: int | None = Field(None, ge=1, description="eval frames measured on (default: all)")
+    method: Literal["sqnr", "drop_one"] = Field(
+        "sqnr", description="sqnr: rank by per-tensor SQNR; drop_one: measure each candidate"
+    )
+    batch: int = Field(2, ge=1, description="nodes kept in float per round")
+
+
+class QuantizeConfig(StepConfig):
+    calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
+    per_channel: bool = True
+    activation_type: Literal["int8", "uint8"] = "int8"
+    activation_symmetric: bool | None = Field(None, description="None: the target's default")
+    weight_symmetric: bool | None = Field(None, description="None: the target's default")
+    exclude: list[str] = Field(
+        default_factory=list, description="node names or fnmatch patterns kept in float"
+    )
+    target: Literal["onnxruntime", "tensorrt", "openvino"] = "onnxruntime"
+    accuracy: AccuracyConfig | None = None
+    equalize: bool = Field(False, description="cross-layer equalization before calibration")
+    bias_correction: bool = Field(False, description="correct conv biases for weight rounding")
+    tensorrt_calibration_cache: bool = Field(
+        False, description="also write a native TensorRT calibration.cache for the FP32 ONNX"
+    )
+    tensorrt_version: str = Field("8.6.1", description="TensorRT version named in the cache")
+
+    @field_validator("tensorrt_version")
+    @classmethod
+    def _version(cls, value: str) -> str:
+        if not re.fullmatch(r"\d+\.\d+\.\d+(\.\d+)?", value):
+            raise ValueError(f"expected a TensorRT version such as 8.6.1, got {value!r}")
+        return value
+
+    @model_validator(mode="after")
+    def _tensorrt_is_symmetric_int8(self) -> QuantizeConfig:
+        if self.target == "tensorrt":
+            if self.activation_type != "int8":
+                raise ValueError("target tensorrt needs activation_type int8 (no uint8 in TensorRT)")
+            if self.activation_symmetric is False or self.weight_symmetric is False:
+                raise ValueError("target tensorrt needs symmetric quantization (zero points 0)")
+        return self
+
+
+@dataclass
+class Settings:
+    """What a preset resolves to: the arguments handed to ``quantize_static``."""
+
+    op_types: list[str]
+    activation_type: QuantType
+    weight_type: QuantType
+    activation_symmetric: bool
+    weight_symmetric: bool
+    extra_options: dict[str, Any] = field(default_factory=dict)
+    weights_in_float: bool = False
+
+
+def settings_for(config: QuantizeConfig, opset: int) -> Settings:
+    """Resolve the target preset plus the explicit overrides."""
+    act = QuantType.QInt8 if config.activation_type == "int8" else QuantType.QUInt8
+    if config.target == "tensorrt":
+        if opset < 13:
+            raise RecipeError(
+                f"quantize target tensorrt needs opset ≥ 13 (per-channel QDQ), the graph is "
+                f"opset {opset}: export with opset 13 or later"
+            )
+        return Settings(
+            op_types=[op for op in DEFAULT_OPS if op not in TENSORRT_FLOAT_OPS],
+            activation_type=QuantType.QInt8,
+            weight_type=QuantType.QInt8,
+            activation_symmetric=True,
+            weight_symmetric=True,
+            extra_options={
+                "ActivationSymmetric": True,
+                "WeightSymmetric": True,
+                "DedicatedQDQPair": True,
+                "AddQDQPairToWeight": True,
+                # TensorRT wants float biases (it folds them itself), not int32 behind a DQ
+                "QuantizeBias": False,
+                "QDQOpTypePerChannelSupportToAxis": {"Conv": 0, "ConvTranspose": 1},
+            },
+            weights_in_float=True,
+        )
+    act_sym = bool(config.activation_symmetric) if config.activation_symmetric is not None else False
+    weight_sym = config.weight_symmetric if config.weight_symmetric is not None else True
+    return Settings(
+        op_types=list(DEFAULT_OPS),
+        activation_type=act,
+        weight_type=QuantType.QInt8,
+        activation_symmetric=act_sym,
+        weight_symmetric=weight_sym,
+        extra_options={"ActivationSymmetric": act_sym, "WeightSymmetric": weight_sym},
+    )
+
+
+# ------------------------------------------------------------------ TensorRT calibration cache
+
+
+def tensorrt_version_number(version: str) -> int:
+    """TensorRT's own version integer (major·1000 + minor·100 + patch): 8.6.1 → 8601,
+    10.14.1 → 101401 — what the cache header carries (``NV_TENSORRT_VERSION``)."""
+    major, minor, patch = (int(p) for p in version.split(".")[:3])
+    return major * 1000 + minor * 100 + patch
+
+
+def write_tensorrt_cache(
+    amax: dict[str, float],
+    path: Path,
+    version: str = "8.6.1",
+    calibrator: str = "EntropyCalibration2",
+) -> Path:
+    """Write a native TensorRT calibration cache (``trtexec --calib``, ``readCalibrationCache``).
+
+    Format: a header ``TRT-<version number>-<calibrator>``, then ``tensor: hex`` per tensor where
+    hex is the IEEE-754 bit pattern of the float32 scale amax/127, as TensorRT writes it. The
+    header names EntropyCalibration2 whatever method measured the ranges, because that is the
+    calibrator ``trtexec --calib`` builds with, and TensorRT ignores a cache whose header names
+    another calibrator or version (caches are version-bound, so the version is configurable).
+    """
+    lines = [f"TRT-{tensorrt_version_number(version)}-{calibrator}"]
+    for name in sorted(amax):
+        scale = float(amax[name]) / 127.0
+        bits = struct.unpack(">I", struct.pack(">f", scale))[0]
+        lines.append(f"{name}: {bits:08x}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def read_tensorrt_cache(path: str | Path) -> dict[str, float]:
+    """amax per tensor from a native TensorRT calibration cache (inverse of the writer)."""
+    text = Path(path).read_text().splitlines()
+    if not text or not text[0].startswith("TRT-"):
+        raise RecipeError("not a TensorRT calibration cache (no TRT-… header)", path)
+    out: dict[str, float] = {}
+    for line_no, line in enumerate(text[1:], start=2):
+        if not line.strip():
+            continue
+        name, sep, value = line.rpartition(":")
+        if not sep:
+            raise RecipeError(f"line {line_no}: expected 'tensor: hex'", path)
+        bits = int(value.strip(), 16)
+        scale = struct.unpack(">f", struct.pack(">I", bits))[0]
+        out[name.strip()] = scale * 127.0
+    return out
+
+
+def write_dynamic_range(amax: dict[str, float], path: Path) -> Path:
+    """``name: amax`` per line, for TensorRT's ``setDynamicRange`` path (its INT8 API sample)."""
+    path.write_text("".join(f"{name}: {amax[name]!r}\n" for name in sorted(amax)))
+    return path
+
+
+def tensor_amax(
+    model_path: Path,
+    reader: FrameReader,
+    method: CalibrationMethod,
+    percentile: float,
+    workdir: Path,
+) -> dict[str, float]:
+    """max(|min|, |max|) of every float tensor of ``model_path`` over the reader's frames."""
+    options: dict[str, Any] = {"percentile": percentile} if method == CalibrationMethod.Percentile else {}
+    calibrator = create_calibrator(
+        model_path,
+        [],  # every node's tensors: TensorRT wants a range for each one
+        augmented_model_path=str(workdir / "trt_augmented.onnx"),
+        calibrate_method=method,
+        extra_options=options,
+    )
+    reader.rewind()
+    calibrator.collect_data(reader)
+    reader.rewind()
+    data = calibrator.compute_data()
+    amax = {}
+    for name, td in data.data.items():
+        lo, hi = (float(np.asarray(v).reshape(-1)[0]) for v in td.range_value)
+        amax[name] = max(abs(lo), abs(hi))
+    return amax
+
+
+# ------------------------------------------------------------------ graph facts
+
+
+def _opset(model: onnx.ModelProto) -> int:
+    return next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), 0)
+
+
+def _inits(model: onnx.ModelProto) -> dict[str, onnx.TensorProto]:
+    return {i.name: i for i in model.graph.initializer}
+
+
+def qdq_summary(model: onnx.ModelProto) -> dict[str, Any]:
+    """Scales and zero points of a QDQ graph, split into activations, weights and biases."""
+    inits = _inits(model)
+    producers = {o: n for n in model.graph.node for o in n.output}
+    groups: dict[str, dict[str, list]] = {
+        k: {"scales": [], "zero_points": []} for k in ("activations", "weights", "biases")
+    }
+    seen: set[tuple[str, str]] = set()
+    for node in model.graph.node:
+        if node.op_type not in ("QuantizeLinear", "DequantizeLinear"):
+            continue
+        src = node.input[0]
+        if node.op_type == "DequantizeLinear" and src in producers and (
+            producers[src].op_type == "QuantizeLinear"
+        ):
+            continue  # the Q of this pair already counted the tensor
+        if src in inits:
+            dtype = inits[src].data_type
+            kind = "biases" if dtype == onnx.TensorProto.INT32 else "weights"
+            if node.op_type == "QuantizeLinear" and ("bias" in src.lower()):
+                kind = "biases"
+        else:
+            kind = "activations"
+        key = (node.input[1], node.input[2] if len(node.input) > 2 else "")
+        if key in seen:
+            continue
+        seen.add(key)
+        scale = numpy_helper.to_array(inits[node.input[1]]) if node.input[1] in inits else None
+        zp = (
+            numpy_helper.to_array(inits[node.input[2]])
+            if len(node.input) > 2 and node.input[2] in inits
+            else np.zeros(1, dtype=np.int8)
+        )
+        if scale is not None:
+            groups[kind]["scales"].extend(np.asarray(scale, dtype=np.float64).reshape(-1).tolist())
+            groups[kind]["zero_points"].extend(np.asarray(zp).reshape(-1).tolist())
+    out: dict[str, Any] = {}
+    for kind, g in groups.items():
+        s = np.asarray(g["scales"])
+        out[kind] = {
+            "count": int(s.size),
+            "scale_min": float(s.min()) if s.size else None,
+            "scale_median": float(np.median(s)) if s.size else None,
+            "scale_max": float(s.max()) if s.size else None,
+            "zero_points_all_zero": bool(all(z == 0 for z in g["zero_points"])),
+        }
+    return out
+
+
+def _matches(patterns: list[str], names: list[str]) -> tuple[list[str], list[str]]:
+    """(node names matched by any pattern, patterns that matched nothing)."""
+    matched: list[str] = []
+    unused: list[str] = []
+    for pattern in patterns:
+        hits = [n for n in names if n == pattern or fnmatch.fnmatchcase(n, pattern)]
+        if not hits:
+            unused.append(pattern)
+        matched.extend(h for h in hits if h not in matched)
+    return matched, unused
+
+
+# ------------------------------------------------------------------ sensitivity
+
+
+def _sqnr(signal_sq: float, noise_sq: float) -> float:
+    eps = float(np.finfo(np.float32).eps)
+    return 20.0 * math.log10(max(math.sqrt(signal_sq), eps) / max(math.sqrt(noise_sq), eps))
+
+
+def _folded_activations(
+    float_model: onnx.ModelProto, qdq_model: onnx.ModelProto
+) -> dict[str, tuple[float, float]]:
+    """Relu/Clip outputs whose node onnxruntime folded into the upstream Q/DQ, with bounds.
+
+    With asymmetric activations the quantizer deletes a Relu/Clip and lets the Q's range do the
+    clipping, so the "pre-QDQ" value of that tensor in the int8 graph is the raw conv output.
+    Comparing it with the post-QDQ value would count the ReLU itself as quantization noise
+    (a meaningless ~3 dB), so the activation is applied to the pre-QDQ value first.
+    """
+    kept = {n.name for n in qdq_model.graph.node}
+    inits = _inits(float_model)
+
+    def const(name: str, default: float) -> float:
+        if name and name in inits:
+            return float(numpy_helper.to_array(inits[name]).reshape(-1)[0])
+        return default
+
+    out = {}
+    for node in float_model.graph.node:
+        if node.name in kept or node.op_type not in ("Relu", "Clip"):
+            continue
+        if node.op_type == "Relu":
+            out[node.output[0]] = (0.0, math.inf)
+        else:
+            lo = const(node.input[1], -math.inf) if len(node.input) > 1 else -math.inf
+            hi = const(node.input[2], math.inf) if len(node.input) > 2 else math.inf
+            out[node.output[0]] = (lo, hi)
+    return out
+
+
+def activation_sqnr(
+    float_path: Path, qdq_path: Path, reader: FrameReader, workdir: Path, frames: int
+) -> dict[str, dict[str, float]]:
+    """Per-tensor SQNR (dB) of a QDQ graph, with onnxruntime's ``qdq_loss_debug`` helpers.
+
+    ``sqnr_db`` is the tensor's own quantization noise (value before vs after its Q→DQ in the
+    int8 graph); ``xmodel_sqnr_db`` compares the int8 graph's value with the float graph's, so it
+    includes everything upstream. Frames are run one at a time and the norms summed, which
+    gives the SQNR over all frames while holding one frame's tensors at a time.
+    """
+    float_aug, qdq_aug = workdir / "sqnr_float.onnx", workdir / "sqnr_qdq.onnx"
+    qdq_debug.modify_model_output_intermediate_tensors(str(float_path), str(float_aug))
+    qdq_debug.modify_model_output_intermediate_tensors(str(qdq_path), str(qdq_aug))
+    folded = _folded_activations(
+        onnx.load(str(float_path)), onnx.load(str(qdq_path), load_external_data=False)
+    )
+    sums: dict[str, list[float]] = {}
+    for i in range(min(frames, len(reader))):
+        one = reader.subset(i, i + 1)
+        float_acts = qdq_debug.collect_activations(str(float_aug), one)
+        one.rewind()
+        qdq_acts = qdq_debug.collect_activations(str(qdq_aug), one)
+        matching = qdq_debug.create_activation_matching(qdq_acts, float_acts)
+        for name, match in matching.items():
+            pre = np.concatenate([np.ravel(a) for a in match["pre_qdq"]]).astype(np.float64)
+            post = np.concatenate([np.ravel(a) for a in match["post_qdq"]]).astype(np.float64)
+            if name in folded:
+                pre = np.clip(pre, *folded[name])
+            acc = sums.setdefault(name, [0.0, 0.0, 0.0, 0.0])
+            acc[0] += float(pre @ pre)
+            acc[1] += float((pre - post) @ (pre - post))
+            if match.get("float"):
+                ref = np.concatenate([np.ravel(a) for a in match["float"]]).astype(np.float64)
+                if ref.shape == post.shape:
+                    acc[2] += float(ref @ ref)
+                    acc[3] += float((ref - post) @ (ref - post))
+        del float_acts, qdq_acts, matching
+    for path in (float_aug, qdq_aug):
+        path.unlink(missing_ok=True)
+    return {
+        name: {
+            "sqnr_db": _sqnr(a[0], a[1]),
+            **({"xmodel_sqnr_db": _sqnr(a[2], a[3])} if a[2] > 0 else {}),
+        }
+        for name, a in sums.items()
+    }
+
+
+def weight_sqnr(
+    model: onnx.ModelProto, nodes: list[onnx.NodeProto], per_channel: bool, symmetric: bool
+) -> dict[str, float]:
+    """SQNR (dB) of each weighted node's int8-rounded weight, keyed by the weight's name."""
+    inits = _inits(model)
+    out = {}
+    for node in nodes:
+        if node.op_type not in WEIGHTED_OPS or len(node.input) < 2 or node.input[1] not in inits:
+            continue
+        w = numpy_helper.to_array(inits[node.input[1]])
+        if w.ndim < 2:
+            continue
+        axis = 1 if node.op_type in ("ConvTranspose", "MatMul") else 0
+        q = fake_quantize(w, per_channel and node.op_type != "MatMul", symmetric, axis=axis)
+        out[node.input[1]] = qdq_debug.compute_signal_to_quantization_noice_ratio(w, q)
+    return out
+
+
+def rank_nodes(
+    model: onnx.ModelProto,
+    candidates: list[onnx.NodeProto],
+    act: dict[str, dict[str, float]],
+    weights: dict[str, float],
+) -> list[dict[str, Any]]:
+    """Quantized nodes ordered by sensitivity, the lowest SQNR first.
+
+    A node's SQNR is the worst over the tensors quantized for it: its weight, its activation
+    inputs and its outputs. Keeping a node in float removes the rounding of its weights and,
+    where no neighbour asks for them, the Q/DQ of its inputs and outputs. A Conv followed by a
+    removable Relu/Clip is judged by the activation's output too, since onnxruntime folds the
+    activation into the Conv's output quantization.
+    """
+    consumers: dict[str, list[onnx.NodeProto]] = {}
+    for n in model.graph.node:
+        for name in n.input:
+            consumers.setdefault(name, []).append(n)
+    ranked = []
+    for node in candidates:
+        parts: list[tuple[float, str]] = []
+        if len(node.input) > 1 and node.input[1] in weights:
+            parts.append((weights[node.input[1]], f"weight {node.input[1]}"))
+        outputs = [*node.input[:1], *node.output]
+        for out in node.output:
+            follow = consumers.get(out, [])
+            if len(follow) == 1 and follow[0].op_type in ("Relu", "Clip"):
+                outputs.extend(follow[0].output)
+        for out in outputs:
+            if out in act:
+                parts.append((act[out]["sqnr_db"], f"activation {out}"))
+        if not parts:
+            continue
+        value, source = min(parts)
+        ranked.append({"node": node.name, "op": node.op_type, "sqnr_db": value, "worst": source})
+    ranked.sort(key=lambda r: r["sqnr_db"])
+    return ranked
+
+
+# ------------------------------------------------------------------ accuracy
+
+
+def _scores(predictor: OrtPredictor, images: np.ndarray, labels: np.ndarray, names: list[str]):
+    cm = ConfusionMatrix(len(names))
+    for i in range(len(images)):
+        cm.update(labels[i], predictor(images[i : i + 1])[0])
+    return scores(cm, names, HEADLINE_CLASSES)
+
+
+def _drop_pp(reference: Any, candidate: Any) -> float:
+    if reference.miou is None or candidate.miou is None:
+        raise RecipeError("quantize.accuracy: no class present in the eval frames; no mIoU")
+    return (reference.miou - candidate.miou) * 100.0
+
+
+# ------------------------------------------------------------------ the step
+
+
+@dataclass
+class _Run:
+    """Everything one quantization attempt needs, so the fallback loop can repeat it."""
+
+    model: onnx.ModelProto  # pre-processed (+ equalized) float graph
+    corrections: dict[str, np.ndarray]
+    reader: FrameReader
+    settings: Settings
+    config: QuantizeConfig
+    tmp: Path
+    out: Path
+
+    def quantize(self, excluded: list[str]) -> Path:
+        source = self.tmp / "float_input.onnx"
+        model = (
+            apply_bias_corrections(self.model, self.corrections, skip=excluded)
+            if self.corrections
+            else self.model
+        )
+        onnx.save(model, str(source))
+        self.reader.rewind()
+        quantize_static(
+            str(source),
+            str(self.out),
+            self.reader,
+            quant_format=QuantFormat.QDQ,
+            op_types_to_quantize=self.settings.op_types,
+            per_channel=self.config.per_channel,
+            activation_type=self.settings.activation_type,
+            weight_type=self.settings.weight_type,
+            nodes_to_exclude=list(excluded),
+            calibrate_method=_METHODS[self.config.calibration.method],
+            extra_options={**self.settings.extra_options, **self._calib_options()},
+            # ranges are measured once and reused by every fallback round
+            calibration_cache_path=str(self.tmp / "ranges.json"),
+        )
+        self.reader.rewind()
+        return source
+
+    def _calib_options(self) -> dict[str, Any]:
+        if self.config.calibration.method == "percentile":
+            return {"CalibPercentile": self.config.calibration.percentile}
+        return {}
+
+
+def apply(config: QuantizeConfig, ctx: StepContext) -> StepResult:
+    if ctx.onnx_path is None:
+        raise RecipeError("quantize must come after export (there is no ONNX graph yet)")
+    if ctx.precision != "fp32":
+        raise RecipeError(f"quantize needs an FP32 graph, but the current one is {ctx.precision}")
+    source = ctx.onnx_path
+    tmp = ctx.workdir / "quantize.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        return _apply(config, ctx, source, tmp)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) -> StepResult:
+    checks: dict[str, Any] = {"target": config.target}
+    settings = settings_for(config, _opset(onnx.load(str(source), load_external_data=False)))
+
+    # 1. calibration frames (selected before any heavy work: a bad split fails fast)
+    all_frames = ctx.data.frames if ctx.data is not None else []
+    selected = select_calibration_frames(all_frames, ctx.eval_frames, config.calibration)
+    calib_frames, calib_images, _ = ctx.load(selected)
+    if len(calib_frames) < config.calibration.frames:
+        ctx.log(
+            f"quantize: {len(calib_frames)} calibration frame(s) available, "
+            f"{config.calibration.frames} requested"
+        )
+    checks["calibration"] = {
+        "frames": [f.rel for f in calib_frames],
+        "tags": tag_counts(calib_frames),
+        "split": config.calibration.split,
+        "stratify": config.calibration.stratify,
+        "seed": config.calibration.seed,
+        "method": config.calibration.method,
+        **({"percentile": config.calibration.percentile} if config.calibration.method == "percentile" else {}),
+    }
+
+    # 2. pre-processing (+ CLE, + bias correction)
+    pre = tmp / "preprocessed.onnx"
+    quant_pre_process(str(source), str(pre))
+    model = onnx.load(str(pre))
+    reader = FrameReader(model, calib_images)
+    if config.equalize:
+        model, report = cross_layer_equalize(model)
+        checks["equalization"] = {k: v for k, v in report.to_dict().items() if k != "details"}
+        _drop_unused_initializers(model)
+    node_names = [n.name for n in model.graph.node]
+    user_excluded, unused = _matches(config.exclude, node_names)
+    if unused:
+        raise RecipeError(
+            f"quantize.exclude: {', '.join(map(repr, unused))} match(es) no node of the graph "
+            f"(node names look like {node_names[0]!r})"
+        )
+    quantized_nodes = [
+        n for n in model.graph.node if n.op_type in settings.op_types and n.name not in user_excluded
+    ]
+    corrections: dict[str, np.ndarray] = {}
+    if config.bias_correction:
+        corrections = measure_bias_corrections(
+            model,
+            reader,
+            [n.name for n in quantized_nodes if n.op_type == "Conv"],
+            per_channel=config.per_channel,
+            symmetric=settings.weight_symmetric,
+            threads=ctx.threads,
+        )
+        shifts = [float(np.abs(v).max()) for v in corrections.values()]
+        checks["bias_correction"] = {
+            "convs": len(corrections),
+            "max_abs_shift": max(shifts) if shifts else None,
+            "median_max_abs_shift": float(np.median(shifts)) if shifts else None,
+        }
+
+    out = ctx.workdir / "model.int8.onnx"
+    run = _Run(model, corrections, reader, settings, config, tmp, out)
+    float_input = run.quantize(user_excluded)
+
+    # 3. per-tensor SQNR (always reported; the ranking for the fallback)
+    act = activation_sqnr(float_input, out, reader, tmp, SQNR_FRAMES)
+    wts = weight_sqnr(model, quantized_nodes, config.per_channel, settings.weight_symmetric)
+    worst = sorted(
+        [{"tensor": k, "kind": "activation", **v} for k, v in act.items()]
+        + [{"tensor": k, "kind": "weight", "sqnr_db": v} for k, v in wts.items()],
+        key=lambda r: r["sqnr_db"],
+    )[:10]
+    checks["worst_tensors_sqnr"] = _rounded(worst)
+    checks["sqnr_frames"] = min(SQNR_FRAMES, len(calib_frames))
+
+    # 4. accuracy budget
+    excluded = list(user_excluded)
+    auto: list[dict[str, Any]] = []
+    if config.accuracy is not None:
+        auto, accuracy = _fallback(config.accuracy, ctx, run, source, model, quantized_nodes, act, wts, excluded)
+        checks["accuracy"] = accuracy
+        excluded += [a["node"] for a in auto]
+
+    checks["excluded"] = [
+        {"pattern": p, "nodes": _matches([p], node_names)[0], "reason": "listed in quantize.exclude"}
+        for p in config.exclude
+    ] + [
+        {
+            "node": a["node"],
+            "op": a["op"],
+            "reason": a["reason"],
+            "sqnr_db": _r(a.get("sqnr_db")),
+            "worst_tensor": a.get("worst"),
+            **({"drop_pp_alone": _r(a["drop_pp_alone"])} if "drop_pp_alone" in a else {}),
+        }
+        for a in auto
+    ]
+    int8_model = onnx.load(str(out))
+    _drop_unused_opsets(int8_model)
+    onnx.save(int8_model, str(out))
+    checks["qdq"] = qdq_summary(int8_model)
+    checks["op_types_quantized"] = sorted({n.op_type for n in quantized_nodes})
+    checks["bytes_float"] = source.stat().st_size
+    checks["bytes_int8"] = out.stat().st_size
+    checks["size_ratio"] = out.stat().st_size / source.stat().st_size
+
+    # 5. TensorRT's own calibration cache for the FP32 graph
+    float_onnx = ctx.float_onnx_path or source
+    if config.tensorrt_calibration_cache:
+        amax = tensor_amax(
+            float_onnx,
+            reader,
+            _METHODS[config.calibration.method],
+            config.calibration.percentile,
+            tmp,
+        )
+        cache = write_tensorrt_cache(amax, ctx.workdir / "calibration.cache", config.tensorrt_version)
+        ranges = write_dynamic_range(amax, ctx.workdir / "dynamic_range.txt")
+        ctx.extra_files["calibration.cache"] = cache
+        ctx.extra_files["dynamic_range.txt"] = ranges
+        checks["tensorrt_calibration_cache"] = {
+            "tensors": len(amax),
+            "header": cache.read_text().splitlines()[0],
+            "for": float_onnx.name,
+        }
+
+    ctx.onnx_path = out
+    ctx.precision = "int8"
+    ctx.notes.extend(_notes(config, settings, out, float_onnx, checks))
+    kept = len(excluded)
+    summary = (
+        f"int8 QDQ for {config.target} ({config.calibration.method} calibration on "
+        f"{len(calib_frames)} frames), file {checks['size_ratio']:.0%} of float"
+        + (f", {kept} node(s) kept in float" if kept else "")
+    )
+    if "accuracy" in checks:
+        summary += f", mIoU drop {checks['accuracy']['miou_drop_pp']:.2f} pp vs float ONNX"
+    return StepResult(summary=summary, checks=checks)
+
+
+def _fallback(
+    acc: AccuracyConfig,
+    ctx: StepContext,
+    run: _Run,
+    float_onnx: Path,
+    model: onnx.ModelProto,
+    quantized_nodes: list[onnx.NodeProto],
+    act: dict[str, dict[str, float]],
+    wts: dict[str, float],
+    excluded: list[str],
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Keep the most sensitive nodes in float until the mIoU drop fits the budget."""
+    frames = ctx.eval_frames[: acc.frames] if acc.frames else ctx.eval_frames
+    if not frames:
+        raise RecipeError("quantize.accuracy: there are no eval frames to measure the drop on")
+    frames, images, labels = ctx.load(frames)
+    names = list(ctx.class_names)
+    reference = _scores(OrtPredictor(float_onnx, threads=ctx.threads, name="float"), images, labels, names)
+
+    def measure() -> Any:
+        return _scores(OrtPredictor(run.out, threads=ctx.threads, name="int8"), images, labels, names)
+
+    current = measure()
+    history = [{"excluded": 0, "miou_drop_pp": _drop_pp(reference, current)}]
+    ranking = rank_nodes(model, [n for n in quantized_nodes if n.name not in excluded], act, wts)
+    reason = "lowest SQNR"
+    if acc.method == "drop_one" and _drop_pp(reference, current) > acc.max_miou_drop:
+        ranking, reason = _drop_one(acc, run, excluded, ranking, measure, reference), "drop-one gain"
+    auto: list[dict[str, Any]] = []
+    while _drop_pp(reference, current) > acc.max_miou_drop:
+        if len(auto) >= acc.max_excluded or len(auto) >= len(ranking):
+            raise RecipeError(
+                f"quantize.accuracy: the mIoU drop is {_drop_pp(reference, current):.3f} pp after "
+                f"keeping {len(auto)} node(s) in float (max_excluded {acc.max_excluded}), over the "
+                f"budget of {acc.max_miou_drop} pp (measured on {len(frames)} eval frames against "
+                f"the float ONNX; int8 mIoU {current.miou * 100:.2f} %, float "
+                f"{reference.miou * 100:.2f} %); kept in float: "
+                + (", ".join(a["node"] for a in auto) or "none")
+            )
+        take = min(acc.batch, acc.max_excluded - len(auto))
+        for entry in ranking[len(auto) : len(auto) + take]:
+            auto.append({**entry, "reason": f"accuracy budget ({reason})"})
+        run.quantize(excluded + [a["node"] for a in auto])
+        current = measure()
+        history.append({"excluded": len(auto), "miou_drop_pp": _drop_pp(reference, current)})
+    return auto, {
+        "frames": len(frames),
+        "reference": "float ONNX",
+        "budget_pp": acc.max_miou_drop,
+        "miou_float": reference.miou,
+        "miou_int8": current.miou,
+        "miou_drop_pp": _drop_pp(reference, current),
+        "miou_headline_float": reference.miou_headline,
+        "miou_headline_int8": current.miou_headline,
+        "miou_headline_drop_pp": (
+            (reference.miou_headline - current.miou_headline) * 100.0
+            if reference.miou_headline is not None and current.miou_headline is not None
+            else None
+        ),
+        "method": acc.method,
+        "rounds": _rounded(history),
+    }
+
+
+def _drop_one(
+    acc: AccuracyConfig,
+    run: _Run,
+    excluded: list[str],
+    ranking: list[dict[str, Any]],
+    measure: Any,
+    reference: Any,
+) -> list[dict[str, Any]]:
+    """Re-rank the SQNR shortlist by the measured mIoU gain of keeping each node alone in float.
+
+    Each candidate costs one quantization and one evaluation, so only the 3 × max_excluded
+    lowest-SQNR nodes are measured; the rest keep their SQNR order behind them.
+    """
+    shortlist = ranking[: max(3 * acc.max_excluded, acc.batch)]
+    measured = []
+    for entry in shortlist:
+        run.quantize([*excluded, entry["node"]])
+        measured.append({**entry, "drop_pp_alone": _drop_pp(reference, measure())})
+    measured.sort(key=lambda e: e["drop_pp_alone"])
+    return measured + ranking[len(shortlist) :]
+
+
+def _notes(
+    config: QuantizeConfig, settings: Settings, out: Path, float_onnx: Path, checks: dict[str, Any]
+) -> list[str]:
+    notes = [
+        f"int8 ({config.target} preset): {out.name} is a QDQ graph calibrated with "
+        f"{config.calibration.method} on {len(checks['calibration']['frames'])} "
+        f"{config.calibration.split} frames."
+    ]
+    if config.target == "tensorrt":
+        notes.append(
+            "TensorRT preset: symmetric int8 (zero points 0), weights kept in float with Q/DQ "
+            "pairs, one Q/DQ pair per consumer, residual Add inputs quantized, Softmax/ArgMax "
+            "left in float."
+        )
+        notes.append(
+            f"TensorRT engine from the QDQ graph: trtexec --onnx={out.name} --int8 --fp16 "
+            f"--saveEngine={out.stem}.plan"
+        )
+    if config.tensorrt_calibration_cache:
+        notes.append(
+            f"TensorRT engine from the FP32 graph with the calibration cache (implicit "
+            f"quantization, TensorRT {config.tensorrt_version}): trtexec --onnx={float_onnx.name} "
+            f"--int8 --calib=calibration.cache --saveEngine={float_onnx.stem}.calibrated-int8.plan "
+            "(the cache is tied to the TensorRT version in its header)"
+        )
+    if config.target == "openvino":
+        notes.append("OpenVINO reads the QDQ graph directly: ov.convert_model('model.int8.onnx').")
+    if settings.activation_type == QuantType.QInt8 and not settings.activation_symmetric:
+        notes.append("activations: asymmetric int8 (onnxruntime's default for QDQ on x86).")
+    return notes
+
+
+def _drop_unused_opsets(model: onnx.ModelProto) -> None:
+    """Keep only the opset imports the graph uses.
+
+    ``quant_pre_process`` saves through onnxruntime, which declares every domain it knows
+    (com.microsoft, nchwc, aten…); consumers such as TensorRT need not see domains no node uses.
+    """
+    used = {n.domain or "" for n in model.graph.node}
+    keep = [o for o in model.opset_import if (o.domain or "") in used or o.domain in ("", "ai.onnx")]
+    del model.opset_import[:]
+    model.opset_import.extend(keep)
+
+
+def _drop_unused_initializers(model: onnx.ModelProto) -> None:
+    used = {name for node in model.graph.node for name in node.input}
+    keep = [i for i in model.graph.initializer if i.name in used]
+    del model.graph.initializer[:]
+    model.graph.initializer.extend(keep)
+
+
+def _r(value: float | None) -> float | None:
+    return None if value is None else round(float(value), 3)
+
+
+def _rounded(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [{k: (_r(v) if isinstance(v, float) else v) for k, v in row.items()} for row in rows]

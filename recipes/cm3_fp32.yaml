@@ -1,0 +1,14 @@
+# CM3 in FP32 for ONNX Runtime: exact removals (softmax -> argmax, dropout), BN fusion, export.
+name: cm3_fp32
+model:
+  checkpoint: ../artifacts/checkpoints/cm3.safetensors
+  arrangement: CM3
+data:
+  root: null            # a Kamino root, or null for the built-in generated sample (said loudly)
+  eval_split: test
+steps:
+  - remove: {softmax: argmax, dropout: true}
+  - fuse_bn: {}
+  - export: {opset: 17, simplify: true, dynamic_batch: true}
+report:
+  latency: {iterations: 500, warmup: 20, batches: [1, 4], threads: 2}

@@ -1,0 +1,78 @@
+"""Shared fixtures. The real Kamino frames live outside the repository and are never copied in."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def kamino_root() -> Path:
+    """The handful of real Kamino frames (``$KAMINO_ROOT`` or ``<repo>/../shared/kamino``)."""
+    root = Path(os.environ.get("KAMINO_ROOT", REPO.parent / "shared" / "kamino"))
+    if not root.is_dir():
+        pytest.skip(f"real Kamino frames not available at {root}")
+    return root
+
+
+@pytest.fixture
+def kamino_corrupt_root(kamino_root: Path) -> Path:
+    """A real Kamino file cut short, beside ``kamino_root`` (``kamino-corrupt``)."""
+    root = kamino_root.parent / "kamino-corrupt"
+    if not root.is_dir():
+        pytest.skip(f"corrupt Kamino sample not available at {root}")
+    return root
+
+
+TINY_INPUT = (65, 97)
+
+
+@pytest.fixture(scope="session")
+def tiny_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small generated Kamino-format tree (16 frames at 120×192)."""
+    from cmsnet_export.data.synth import generate
+
+    root = tmp_path_factory.mktemp("kamino") / "tiny"
+    generate(root, frames=16, seed=3, size=(120, 192), progress=False)
+    return root
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tiny_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A CM3 at 65×97 trained for a few steps on ``tiny_data`` (so its labels are not constant)."""
+    from cmsnet_export.train import AugmentConfig, DataConfig, TrainConfig, train
+
+    out = tmp_path_factory.mktemp("ckpt") / "cm3.safetensors"
+    config = TrainConfig(
+        arrangement="CM3",
+        input_size=TINY_INPUT,
+        data=DataConfig(root=tiny_data),
+        augment=AugmentConfig(crop=None),
+        output=out,
+        epochs=3,
+        batch_size=4,
+        lr=0.02,
+        val_every=3,
+    )
+    assert train(config, log=lambda _: None)["finished"]
+    return out
+
+
+def write_recipe(path: Path, checkpoint: Path, data: Path, steps: str, extra: str = "") -> Path:
+    """A recipe YAML with tiny latency settings, for tests."""
+    path.write_text(
+        f"""name: {path.stem}
+model: {{checkpoint: {checkpoint}}}
+data: {{root: {data}, eval_split: test}}
+steps:
+{steps}
+report:
+  latency: {{iterations: 3, warmup: 1, batches: [1], threads: 1}}
+  examples: 2
+{extra}"""
+    )
+    return path

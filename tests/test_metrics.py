@@ -1,0 +1,73 @@
+"""Metrics against hand-computed confusion matrices, including absent classes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cmsnet_export.metrics import ConfusionMatrix, scores
+
+NAMES = ["background", "road", "car", "person"]
+
+
+def test_streaming_matrix_equals_hand_count() -> None:
+    cm = ConfusionMatrix(4)
+    cm.update(np.array([[0, 1], [1, 2]]), np.array([[0, 1], [2, 2]]))
+    cm.update(np.array([1, 1, 255]), np.array([1, 0, 3]))  # 255 = ignored
+    expected = np.zeros((4, 4), int)
+    expected[0, 0] = 1
+    expected[1, 1] = 2
+    expected[1, 2] = 1
+    expected[1, 0] = 1
+    expected[2, 2] = 1
+    np.testing.assert_array_equal(cm.matrix, expected)
+
+
+def test_scores_by_hand() -> None:
+    # rows: truth, cols: prediction
+    n = np.array(
+        [
+            [50, 5, 0, 0],
+            [10, 30, 0, 0],
+            [0, 1, 4, 0],
+            [0, 0, 0, 0],  # person: absent from truth and prediction
+        ]
+    )
+    s = scores(n, NAMES)
+    t = n.sum(1)
+    iou_bg = 50 / (55 + 60 - 50)
+    iou_road = 30 / (40 + 36 - 30)
+    iou_car = 4 / (5 + 4 - 4)
+    assert s.pacc == pytest.approx(84 / 100)
+    assert s.per_class["background"].iou == pytest.approx(iou_bg)
+    assert s.per_class["road"].iou == pytest.approx(iou_road)
+    assert s.per_class["car"].iou == pytest.approx(iou_car)
+    assert s.per_class["car"].acc == pytest.approx(4 / 5)
+    assert s.per_class["person"].iou is None and s.per_class["person"].acc is None
+    assert s.absent == ("person",)
+    assert s.miou == pytest.approx((iou_bg + iou_road + iou_car) / 3)
+    assert s.mcpacc == pytest.approx((50 / 55 + 30 / 40 + 4 / 5) / 3)
+    assert s.fwiou == pytest.approx((t[0] * iou_bg + t[1] * iou_road + t[2] * iou_car) / 100)
+
+
+def test_predicted_but_absent_from_truth_counts_as_zero_iou() -> None:
+    n = np.array([[8, 0, 2, 0], [0, 5, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]])
+    s = scores(n, NAMES)
+    assert s.per_class["car"].iou == 0.0  # predicted where there is none: a real error
+    assert s.per_class["car"].acc is None  # no car pixels to be right about
+    assert s.absent == ("person",)
+    assert s.miou == pytest.approx((8 / 10 + 1.0 + 0.0) / 3)
+
+
+def test_headline_subset() -> None:
+    names = [*NAMES, "cone"]
+    n = np.diag([10, 10, 10, 0, 10])
+    n[4, 0] = 10  # cone always wrong half the time
+    s = scores(n, names, headline=("road", "car"))
+    assert s.miou_headline == pytest.approx(1.0)
+    assert s.miou < 1.0
+
+
+def test_shape_mismatch_is_refused() -> None:
+    with pytest.raises(ValueError, match="does not match"):
+        scores(np.zeros((3, 3)), NAMES)
