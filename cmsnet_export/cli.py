@@ -15,6 +15,7 @@ from typing import Annotated
 
 import typer
 from rich.table import Table
+from typer import _click as click
 
 from .errors import CmsnetError
 from .progress import console
@@ -108,9 +109,7 @@ def synth(
 @app.command()
 def train(
     config: Annotated[Path, typer.Argument(help="training YAML")],
-    max_steps: Annotated[
-        int | None, typer.Option(help="stop after this step (resumable)")
-    ] = None,
+    max_steps: Annotated[int | None, typer.Option(help="stop after this step (resumable)")] = None,
 ) -> None:
     """Train an arrangement on a Kamino root's train split (CPU), resumable; writes safetensors."""
     from .train import load_train_config
@@ -131,9 +130,7 @@ def eval_(
     ] = None,
     split: Annotated[str, typer.Option()] = "test",
     frames: Annotated[int | None, typer.Option(min=1, help="at most this many frames")] = None,
-    input: Annotated[
-        str | None, typer.Option("--input", help="HxW (ONNX: from the graph)")
-    ] = None,
+    input: Annotated[str | None, typer.Option("--input", help="HxW (ONNX: from the graph)")] = None,
     strict: Annotated[bool, typer.Option(help="a corrupt frame is an error")] = False,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
@@ -151,6 +148,236 @@ def eval_(
     print_evaluation(result, console)
 
 
+# --- comparison, checking and benchmarking commands (issue 6) start ---
+@app.command()
+def compare(
+    reports: Annotated[
+        list[Path],
+        typer.Argument(help="report.json files or their folders, and bench JSON files"),
+    ],
+    min_fps: Annotated[
+        float | None, typer.Option("--min-fps", help="at least this FPS at batch 1")
+    ] = None,
+    max_miou_drop: Annotated[
+        float | None, typer.Option("--max-miou-drop", help="at most this mIoU drop (pp)")
+    ] = None,
+    sort: Annotated[
+        str, typer.Option(help="fps | miou | drop | size | macs | params | speedup")
+    ] = "fps",
+    md: Annotated[
+        Path | None, typer.Option("--md", help="write the comparison as Markdown")
+    ] = None,
+    html: Annotated[Path | None, typer.Option("--html", help="write a self-contained page")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="one JSON object on stdout")] = False,
+    allow_mixed: Annotated[
+        bool, typer.Option("--allow-mixed", help="rank reports timed on different machines")
+    ] = False,
+) -> None:
+    """One table of every artefact, the Pareto front, and the best variant under constraints."""
+    from rich import box
+
+    from .report.compare import compare as run_compare
+    from .report.compare import render_markdown
+    from .report.html import compare_table_rows, render_compare_html
+
+    result = run_compare(reports, min_fps, max_miou_drop, sort, allow_mixed)
+    if md is not None:
+        md.write_text(render_markdown(result), encoding="utf-8")
+    if html is not None:
+        html.write_text(
+            render_compare_html(result["rows"], result["decision"], notes=result["notes"]),
+            encoding="utf-8",
+        )
+    if as_json:
+        typer.echo(json.dumps(result))
+        return
+    header, cells = compare_table_rows(result["rows"])
+    # two tables, so each fits a terminal: the numbers that rank, then what each artefact is
+    what = ("arrangement", "steps", "precision", "params", "GMACs", "MiB")
+    best = result["decision"]["best"]
+    for title, columns in (
+        ("artefacts, best first (◆ = Pareto front: mIoU vs FPS at batch 1)", None),
+        ("what each artefact is", what),
+    ):
+        keep = [
+            i
+            for i, h in enumerate(header)
+            if i == 0 or (h in columns if columns else h not in (*what, "measured on"))
+        ]
+        table = Table(title=title, box=box.SIMPLE_HEAD)
+        for i in keep:
+            table.add_column(
+                "◆" if header[i] == "Pareto" else header[i],
+                justify="left" if i == 0 or header[i] in what else "right",
+                no_wrap=header[i] not in ("steps", "worst condition"),  # never cut a number
+            )
+        for row, cell in zip(result["rows"], cells, strict=True):
+            table.add_row(
+                *(cell[i] for i in keep), style="bold green" if row["name"] == best else None
+            )
+        console.print(table)
+    for line in result["decision"]["summary"]:
+        say(line)
+    for name, why in result["decision"]["lost"].items():
+        say(f"  {name}: {why}")
+    for note in result["notes"]:
+        say(f"[yellow]note:[/yellow] {note}")
+    for path in (md, html):
+        if path is not None:
+            say(f"wrote {path}")
+
+
+@app.command()
+def check(
+    artifact: Annotated[Path, typer.Argument(help="ONNX artefact")],
+    data: Annotated[
+        Path | None, typer.Option(help="Kamino root (default: built-in sample)")
+    ] = None,
+    frames: Annotated[int, typer.Option(min=1, help="eval frames to compare on")] = 8,
+    threshold: Annotated[
+        float, typer.Option(help="minimum pixel agreement with ONNX Runtime CPU (0–1)")
+    ] = 0.995,
+    runtime: Annotated[
+        list[str] | None,
+        typer.Option(help="only these runtimes (repeatable; default: every one present)"),
+    ] = None,
+    iterations: Annotated[int, typer.Option(min=1, help="latency runs per runtime")] = 5,
+    threads: Annotated[int, typer.Option(min=1)] = 2,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """Same frames in every runtime present; exit 1 if one disagrees with ONNX Runtime CPU."""
+    from .check import check as run_check
+
+    result = run_check(
+        artifact, data, frames, runtime, threshold, iterations=iterations, threads=threads, log=say
+    )
+    if as_json:
+        typer.echo(json.dumps(result))
+    else:
+        from rich import box
+
+        table = Table(
+            title=f"{artifact} on {len(result['frames'])} frames ({result['data']})",
+            box=box.SIMPLE_HEAD,
+        )
+        for col in ("runtime", "agree %", "worst %", "max|Δ|", "mIoU %", "ms", "FPS", ""):
+            table.add_column(col, justify="left" if col == "runtime" else "right", no_wrap=True)
+        for name, r in result["runtimes"].items():
+            if "error" in r:
+                table.add_row(name, *["–"] * 6, "[red]FAIL[/red]")
+                continue
+            lat = r["latency"]
+            table.add_row(
+                name,
+                f"{100 * r['agreement']:.3f}",
+                f"{100 * r['min_frame_agreement']:.3f}",
+                "–" if r["max_abs_diff"] is None else f"{r['max_abs_diff']:.2e}",
+                "–" if r["miou"] is None else f"{100 * r['miou']:.2f}",
+                f"{lat['mean_ms']:.2f}",
+                f"{lat['fps']:.1f}",
+                "[green]ok[/green]" if r["passed"] else "[red]FAIL[/red]",
+            )
+        console.print(table)
+        for name, r in result["runtimes"].items():
+            say(f"[dim]{name}: {r.get('runtime') or r.get('error')}[/dim]")
+        for name, why in result["unavailable"].items():
+            say(f"[dim]{name}: not checked, {why}[/dim]")
+        for note in result["notes"]:
+            say(f"[yellow]note:[/yellow] {note}")
+    if not result["passed"]:
+        for failure in result["failures"]:
+            console.print(f"[red]check failed:[/red] {failure}", highlight=False, soft_wrap=True)
+        raise SystemExit(1)
+    if not as_json:
+        say(
+            f"[green]all {len(result['runtimes'])} runtime(s) agree[/green] (≥ {100 * threshold:.2f} %)"
+        )
+
+
+@app.command()
+def bench(
+    artifact: Annotated[Path, typer.Argument(help="ONNX artefact")],
+    runtime: Annotated[str, typer.Option(help="onnxruntime | openvino")] = "onnxruntime",
+    providers: Annotated[
+        str, typer.Option(help="comma-separated ORT providers, or the OpenVINO device")
+    ] = "",
+    iterations: Annotated[int, typer.Option(min=1)] = 500,
+    warmup: Annotated[int, typer.Option(min=0)] = 20,
+    batches: Annotated[str, typer.Option(help="comma-separated batch sizes")] = "1,4",
+    threads: Annotated[int, typer.Option(min=1)] = 2,
+    out: Annotated[
+        Path | None, typer.Option(help="JSON to write (default <stem>.bench-<host>.json)")
+    ] = None,
+) -> None:
+    """Time an artefact on this machine (numpy + a runtime only); JSON for `compare`."""
+    from .bench import bench as run_bench
+    from .bench import parse_batches, summary_lines, write_bench
+
+    result = run_bench(
+        artifact,
+        runtime,
+        [p for p in providers.split(",") if p] or None,
+        iterations,
+        warmup,
+        parse_batches(batches),
+        threads,
+    )
+    path = write_bench(result, out)
+    for line in summary_lines(result):
+        say(line)
+    say(f"[green]wrote {path}[/green]")
+
+
+@app.command()
+def robustness(
+    artifact: Annotated[Path, typer.Argument(help="ONNX artefact")],
+    reference: Annotated[Path, typer.Option(help="the PyTorch checkpoint it was made from")],
+    data: Annotated[
+        Path | None, typer.Option(help="Kamino root (default: built-in sample)")
+    ] = None,
+    frames: Annotated[int, typer.Option(min=1)] = 8,
+    levels: Annotated[
+        str, typer.Option(help="comma-separated severity levels in 0–1")
+    ] = "0,0.25,0.5,0.75,1",
+    out: Annotated[Path, typer.Option(help="folder for robustness.json/.html/.png")] = Path(
+        "robustness"
+    ),
+) -> None:
+    """Fog and Gaussian-noise curves: reference vs artefact mIoU at increasing severity."""
+    from .robustness import robustness as run_robustness
+
+    try:
+        parsed = [float(v) for v in levels.split(",") if v.strip()]
+    except ValueError:
+        raise CmsnetError(f"--levels: expected numbers such as 0,0.5,1, got {levels!r}") from None
+    result = run_robustness(artifact, reference, data, frames, parsed, out_dir=out, log=say)
+    for name, rows in result["curves"].items():
+        worst = max(rows, key=lambda r: r["drop_pp"] if r["drop_pp"] is not None else -1e9)
+        say(
+            f"{name}: worst drop {worst['drop_pp']:.2f} pp at {worst['severity_pct']:.1f} %"
+            if worst["drop_pp"] is not None
+            else f"{name}: no mIoU"
+        )
+    say(f"[green]wrote {out}/robustness.json, robustness.html, robustness.png[/green]")
+
+
+# --- comparison, checking and benchmarking commands (issue 6) end ---
+
+
+@app.command()
+def verify(
+    folder: Annotated[Path, typer.Argument(help="an artefact folder (report.json inside)")],
+) -> None:
+    """Re-hash the artefact and re-check its accuracy on a few frames against its report."""
+    from .verify import verify as run_verify
+
+    result = run_verify(folder)
+    say(
+        f"[green]verified[/green] {folder}: sha256 ok, mIoU {100 * (result['miou_measured'] or 0):.2f} % "
+        f"on {result['frames']} frames (report {100 * (result['miou_report'] or 0):.2f} %)"
+    )
+
+
 @app.command()
 def schema() -> None:
     """Print the recipe JSON Schema (for editors)."""
@@ -165,19 +392,19 @@ def main(argv: list[str] | None = None) -> None:
         args.insert(0, "run")
     logging.basicConfig(format="warning: %(message)s", level=logging.WARNING)
     try:
-        app(args, standalone_mode=False)
+        # typer (non-standalone) turns Ctrl-C/SIGTERM into a returned 130 and `Exit(n)` into n
+        code = app(args, standalone_mode=False)
     except CmsnetError as exc:
         console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
         raise SystemExit(2) from None
     except KeyboardInterrupt:
-        console.print("[red]interrupted[/red]; nothing was published")
-        raise SystemExit(130) from None
-    except Exception as exc:  # click usage errors
-        import click
-
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            raise SystemExit(exc.exit_code) from None
-        if isinstance(exc, click.exceptions.Abort):
-            raise SystemExit(1) from None
-        raise
+        code = 130
+    except click.ClickException as exc:  # usage errors: bad option, missing argument
+        exc.show()
+        raise SystemExit(exc.exit_code) from None
+    except typer.Abort:
+        raise SystemExit(1) from None
+    if code == 130:
+        console.print("[red]interrupted[/red]: nothing was published")
+    if isinstance(code, int) and code:
+        raise SystemExit(code)

@@ -29,6 +29,7 @@ from .data.sample import builtin_sample, resolve_data
 from .errors import CmsnetError
 from .evaluate import evaluate
 from .latency import cpu_model, peak_rss_mb, rss_mb, time_interleaved
+from .metrics import ConfusionMatrix, scores
 from .models import arrangement, count_macs, count_params, count_params_keras, layer_table
 from .onnx_graph import conv_macs, io_description
 from .recipe import Recipe, load_recipe, recipe_as_dict
@@ -269,7 +270,11 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
         },
         "pixel_agreement": art.agreement,
     }
+    report["verification"] = verification_record(
+        art_predictor, eval_frames, eval_images, eval_labels, checkpoint.class_names
+    )
     # --- latency, interleaved, same inputs and threads
+    log("timing reference and artefact (interleaved)")
     report["latency"] = {"artifact": {}, "reference": {}}
     runtime_name = f"onnxruntime {__import__('onnxruntime').__version__} " + ",".join(
         art_predictor.session.get_providers()
@@ -320,6 +325,25 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
     (workdir / "report.json").write_text(json.dumps(report, indent=2))
     write_markdown(report, workdir / "report.md")
     _write_html(report, results, eval_images, eval_labels, workdir)
+
+
+VERIFY_FRAMES = 4
+
+
+def verification_record(
+    predictor: OrtPredictor,
+    frames: Sequence[Frame],
+    images: np.ndarray,
+    labels: np.ndarray,
+    class_names: Sequence[str],
+) -> dict[str, Any]:
+    """The artefact's scores on the first few eval frames, for ``cmsnet-export verify``."""
+    n = min(VERIFY_FRAMES, len(frames))
+    cm = ConfusionMatrix(len(class_names))
+    for i in range(n):
+        cm.update(labels[i], predictor(images[i : i + 1])[0])
+    s = scores(cm, class_names)
+    return {"frames": [f.rel for f in frames[:n]], "miou": s.miou, "pacc": s.pacc}
 
 
 def _write_html(

@@ -28,7 +28,7 @@ from .errors import CmsnetError
 from .evaluate import evaluate
 from .metrics import HEADLINE_CLASSES
 from .models.cmsnet import ArrangementConfig, CMSNet, arrangement
-from .progress import progress_bar
+from .progress import console, progress_bar
 from .runtimes import TorchPredictor
 
 
@@ -234,6 +234,8 @@ def train(config: TrainConfig, max_steps: int | None = None, log: Any = print) -
                 info += f" val mIoU {val:.3f}"
                 _save_resume(resume, model, optimizer, step, digest)
             bar.update(task, completed=step, info=info)
+            if not console.is_terminal and (step % 100 == 0 or "val" in info):
+                log(f"step {step}/{total} lr {lr:.5f} {info}")  # a log file gets plain lines
     if step < total:
         _save_resume(resume, model, optimizer, step, digest)
         log(f"stopped at step {step}/{total}; run again to resume")

@@ -16,8 +16,6 @@ from collections.abc import Iterable
 import numpy as np
 import onnx
 import onnxruntime as ort
-import torch
-import torch.nn.functional as F
 from onnx import numpy_helper
 
 from .calibration import FrameReader
@@ -57,25 +55,40 @@ def _attr(node: onnx.NodeProto, name: str, default):
 
 
 def _conv_delta(x: np.ndarray, delta: np.ndarray, node: onnx.NodeProto) -> np.ndarray | None:
-    """Per-output-channel mean of conv(x, ΔW) (no bias), or None for unsupported attributes."""
+    """Per-output-channel mean of conv(x, ΔW) (no bias), or None for unsupported attributes.
+
+    The mean over output positions of Σ ΔW[o, c, i, j] · x[c, s·p + d·(i, j)] is
+    Σ ΔW[o, c, i, j] · M[c, i, j], where M is the mean of the padded input seen by kernel tap
+    (i, j): kh·kw strided slices and one contraction instead of a full convolution.
+    """
     if _attr(node, "auto_pad", b"NOTSET") not in (b"NOTSET", "NOTSET") or x.ndim != 4:
         return None
-    pads = list(_attr(node, "pads", [0, 0, 0, 0]))
-    strides = list(_attr(node, "strides", [1, 1]))
-    dilations = list(_attr(node, "dilations", [1, 1]))
+    if delta.ndim != 4:
+        return None
+    top, left, bottom, right = list(_attr(node, "pads", [0, 0, 0, 0]))
+    sh, sw = list(_attr(node, "strides", [1, 1]))
+    dh, dw = list(_attr(node, "dilations", [1, 1]))
     group = int(_attr(node, "group", 1))
-    xt = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
-    # ONNX pads are (top, left, bottom, right); F.pad wants (left, right, top, bottom)
-    xt = F.pad(xt, (pads[1], pads[3], pads[0], pads[2]))
-    with torch.inference_mode():
-        out = F.conv2d(
-            xt,
-            torch.from_numpy(delta.astype(np.float32)),
-            stride=strides,
-            dilation=dilations,
-            groups=group,
-        )
-    return out.mean(dim=(0, 2, 3)).double().numpy()
+    xp = np.pad(x.astype(np.float64), ((0, 0), (0, 0), (top, bottom), (left, right)))
+    _, channels, height, width = xp.shape
+    cout, cin_group, kh, kw = delta.shape
+    oh = (height - dh * (kh - 1) - 1) // sh + 1
+    ow = (width - dw * (kw - 1) - 1) // sw + 1
+    if oh < 1 or ow < 1 or channels != cin_group * group or cout % group:
+        return None
+    taps = np.empty((channels, kh, kw))
+    for i in range(kh):
+        for j in range(kw):
+            window = xp[
+                :,
+                :,
+                i * dh : i * dh + sh * (oh - 1) + 1 : sh,
+                j * dw : j * dw + sw * (ow - 1) + 1 : sw,
+            ]
+            taps[:, i, j] = window.mean(axis=(0, 2, 3))
+    d = delta.astype(np.float64).reshape(group, cout // group, cin_group, kh, kw)
+    t = taps.reshape(group, cin_group, kh, kw)
+    return np.einsum("gocij,gcij->go", d, t).reshape(cout)
 
 
 def measure_bias_corrections(

@@ -78,7 +78,13 @@ def _attr(node: onnx.NodeProto, name: str, default: Any) -> Any:
     return default
 
 
-def _scalar(inits: dict[str, onnx.TensorProto], consts: dict[str, np.ndarray], name: str):
+class _Dynamic(Exception):
+    """A Clip bound that is computed at run time (cannot be rescaled statically)."""
+
+
+def _scalar(
+    inits: dict[str, onnx.TensorProto], consts: dict[str, np.ndarray], name: str
+) -> float | None:
     if not name:
         return None
     if name in inits:
@@ -86,20 +92,23 @@ def _scalar(inits: dict[str, onnx.TensorProto], consts: dict[str, np.ndarray], n
     elif name in consts:
         value = consts[name]
     else:
-        return "dynamic"
-    return float(value.reshape(-1)[0]) if value.size == 1 else "dynamic"
+        raise _Dynamic(name)
+    if value.size != 1:
+        raise _Dynamic(name)
+    return float(value.reshape(-1)[0])
 
 
 def _clip_bounds(
     node: onnx.NodeProto, inits: dict[str, onnx.TensorProto], consts: dict[str, np.ndarray]
 ) -> tuple[float | None, float | None] | None:
-    """(min, max) of a Clip, or None when they are not constants."""
-    if len(node.input) > 1:  # opset ≥ 11: bounds are inputs
-        lo = _scalar(inits, consts, node.input[1]) if len(node.input) > 1 else None
-        hi = _scalar(inits, consts, node.input[2]) if len(node.input) > 2 else None
-    else:
-        lo, hi = _attr(node, "min", None), _attr(node, "max", None)
-    if lo == "dynamic" or hi == "dynamic":
+    """(min, max) of a Clip (None = unbounded side), or None when they are not constants."""
+    try:
+        if len(node.input) > 1:  # opset ≥ 11: bounds are inputs
+            lo = _scalar(inits, consts, node.input[1])
+            hi = _scalar(inits, consts, node.input[2]) if len(node.input) > 2 else None
+        else:
+            lo, hi = _attr(node, "min", None), _attr(node, "max", None)
+    except _Dynamic:
         return None
     return lo, hi
 
@@ -240,11 +249,13 @@ def equalize(
         dtype = onnx.helper.tensor_dtype_to_np_dtype(inits[name].data_type)
         inits[name].CopyFrom(numpy_helper.from_array(value.astype(dtype), name))
 
+    bounds: set[str] = set()
     for pair, ratio_before in zip(pairs, before, strict=True):
         assert pair.total_scale is not None
         if pair.act is not None and pair.act.op_type == "Clip":
             assert pair.clip_max is not None
             if not np.allclose(pair.total_scale, 1.0, rtol=0, atol=1e-12):
+                bounds.update(pair.act.input[1:])
                 _clip_to_relu_min(graph, pair.act, pair.clip_max / pair.total_scale)
                 report.clips_rewritten += 1
         report.pairs.append(
@@ -258,6 +269,11 @@ def equalize(
                 "scale_max": float(pair.total_scale.max()),
             }
         )
+    # the Clip bounds are shared initializers; drop those no node reads any more
+    used = {name for node in graph.node for name in node.input}
+    stale = [i for i in graph.initializer if i.name in bounds and i.name not in used]
+    for init in stale:
+        graph.initializer.remove(init)
     return model, report
 
 
@@ -270,7 +286,9 @@ def _clip_to_relu_min(graph: onnx.GraphProto, clip: onnx.NodeProto, threshold: n
         numpy_helper.from_array(threshold.astype(np.float32).reshape(1, -1, 1, 1), const)
     )
     relu = onnx.helper.make_node("Relu", [clip.input[0]], [relu_out], name=f"{name}/cle_relu")
-    minimum = onnx.helper.make_node("Min", [relu_out, const], [clip.output[0]], name=f"{name}/cle_min")
+    minimum = onnx.helper.make_node(
+        "Min", [relu_out, const], [clip.output[0]], name=f"{name}/cle_min"
+    )
     nodes = list(graph.node)
     index = nodes.index(clip)
     graph.node.remove(clip)

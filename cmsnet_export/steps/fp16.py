@@ -62,6 +62,9 @@ def _restore_output_types(converted: onnx.ModelProto, original: onnx.ModelProto)
         if node is not None and cast_to == onnx.TensorProto.FLOAT16 and source_type == target:
             # drop the pointless Cast: rename its FP32 input to the output name
             converted.graph.node.remove(node)
+            stale = [v for v in converted.graph.value_info if v.name == source]
+            for v in stale:
+                converted.graph.value_info.remove(v)
             for other in converted.graph.node:
                 for i, name in enumerate(other.input):
                     if name == source:
@@ -107,8 +110,10 @@ def apply(config: Fp16Config, ctx: StepContext) -> StepResult:
     original = onnx.load(str(source))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # one "truncated to 1e-07" warning per tiny weight
+        work = onnx.ModelProto()
+        work.CopyFrom(original)  # the converter edits its argument in place
         converted = float16.convert_float_to_float16(
-            original,
+            work,
             keep_io_types=config.keep_io_types,
             op_block_list=config.op_block_list,
         )

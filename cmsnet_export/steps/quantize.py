@@ -9,14 +9,16 @@ need differs, hence presets:
 - ``onnxruntime``: int8 weights stored as int8 initializers (the file shrinks ~4×), per-channel,
   onnxruntime's own defaults otherwise (asymmetric activations).
 - ``tensorrt``: symmetric int8 activations and weights (TensorRT rejects non-zero zero points),
-  one Q→DQ pair per consumer, weights kept in float behind their own Q→DQ pair, Q/DQ on the
-  residual Add inputs, nothing quantized at the Softmax/ArgMax, opset ≥ 13 (per-channel DQ).
+  one Q→DQ pair per consumer, weights kept in float behind their own Q→DQ pair, float biases,
+  Q/DQ on the residual Add inputs, nothing quantized at the Softmax/ArgMax, opset ≥ 13
+  (per-channel DQ needs the ``axis`` attribute).
 - ``openvino``: QDQ with symmetric int8 weights (what its int8 kernels use).
 
-With ``accuracy`` set, the int8 graph is scored against the float ONNX graph (not the PyTorch
-reference: the question is what quantization itself cost) on the eval frames; while the mIoU
-drop exceeds the budget, the most sensitive nodes are kept in float, a batch at a time, and the
-step fails with the numbers if ``max_excluded`` nodes are not enough.
+The int8 graph is always scored against the float ONNX graph (not the PyTorch reference: the
+question is what quantization itself cost) on the eval frames. With ``accuracy`` set, while the
+mIoU drop exceeds the budget the most sensitive nodes are kept in float, a batch at a time, and
+the step fails with the numbers if ``max_excluded`` nodes are not enough. Node names (for
+``exclude`` too) are those of the graph after ``quant_pre_process``, i.e. the export's names.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from onnxruntime.quantization import (
     quantize_static,
 )
 from onnxruntime.quantization import qdq_loss_debug as qdq_debug
+from onnxruntime.quantization.calibrate import save_tensors_data
 from onnxruntime.quantization.registry import QDQRegistry, QLinearOpsRegistry
 from onnxruntime.quantization.shape_inference import quant_pre_process
 from pydantic import Field, field_validator, model_validator
@@ -54,7 +57,8 @@ from .calibration import CalibrationConfig, FrameReader, select_calibration_fram
 from .equalize import equalize as cross_layer_equalize
 
 #: Calibration frames the per-tensor SQNR is measured on. Every intermediate tensor of both
-#: graphs is held for one frame at a time (several GB at 483×769), so a few frames suffice.
+#: graphs is held for one frame at a time (CM3 at 483×769: ~0.6 GB float, ~1.5 GB for the QDQ
+#: graph's pre/post pairs), and a couple of frames rank tensors as well as many.
 SQNR_FRAMES = 2
 #: Ops never quantized for TensorRT: its QDQ Softmax must be symmetric (onnxruntime's is not)
 #: and ArgMax outputs indices; both stay in float/int.
@@ -83,7 +87,9 @@ class AccuracyConfig(StepConfig):
 
 
 class QuantizeConfig(StepConfig):
-    calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
+    calibration: CalibrationConfig = Field(
+        default_factory=lambda: CalibrationConfig.model_validate({})
+    )
     per_channel: bool = True
     activation_type: Literal["int8", "uint8"] = "int8"
     activation_symmetric: bool | None = Field(None, description="None: the target's default")
@@ -111,7 +117,9 @@ class QuantizeConfig(StepConfig):
     def _tensorrt_is_symmetric_int8(self) -> QuantizeConfig:
         if self.target == "tensorrt":
             if self.activation_type != "int8":
-                raise ValueError("target tensorrt needs activation_type int8 (no uint8 in TensorRT)")
+                raise ValueError(
+                    "target tensorrt needs activation_type int8 (no uint8 in TensorRT)"
+                )
             if self.activation_symmetric is False or self.weight_symmetric is False:
                 raise ValueError("target tensorrt needs symmetric quantization (zero points 0)")
         return self
@@ -127,7 +135,6 @@ class Settings:
     activation_symmetric: bool
     weight_symmetric: bool
     extra_options: dict[str, Any] = field(default_factory=dict)
-    weights_in_float: bool = False
 
 
 def settings_for(config: QuantizeConfig, opset: int) -> Settings:
@@ -154,9 +161,10 @@ def settings_for(config: QuantizeConfig, opset: int) -> Settings:
                 "QuantizeBias": False,
                 "QDQOpTypePerChannelSupportToAxis": {"Conv": 0, "ConvTranspose": 1},
             },
-            weights_in_float=True,
         )
-    act_sym = bool(config.activation_symmetric) if config.activation_symmetric is not None else False
+    act_sym = (
+        bool(config.activation_symmetric) if config.activation_symmetric is not None else False
+    )
     weight_sym = config.weight_symmetric if config.weight_symmetric is not None else True
     return Settings(
         op_types=list(DEFAULT_OPS),
@@ -172,10 +180,11 @@ def settings_for(config: QuantizeConfig, opset: int) -> Settings:
 
 
 def tensorrt_version_number(version: str) -> int:
-    """TensorRT's own version integer (major·1000 + minor·100 + patch): 8.6.1 → 8601,
-    10.14.1 → 101401 — what the cache header carries (``NV_TENSORRT_VERSION``)."""
+    """TensorRT's own version integer, what the cache header carries (``NV_TENSORRT_VERSION``):
+    major·1000 + minor·100 + patch up to TensorRT 9 (8.6.1 → 8601, 7.1.3 → 7103), major·10000 +
+    minor·100 + patch from TensorRT 10 on (10.14.1 → 101401)."""
     major, minor, patch = (int(p) for p in version.split(".")[:3])
-    return major * 1000 + minor * 100 + patch
+    return major * (10000 if major >= 10 else 1000) + minor * 100 + patch
 
 
 def write_tensorrt_cache(
@@ -225,21 +234,33 @@ def write_dynamic_range(amax: dict[str, float], path: Path) -> Path:
     return path
 
 
+def calibrator_options(calibration: CalibrationConfig) -> dict[str, Any]:
+    """Options for onnxruntime's ``create_calibrator``.
+
+    Entropy: 1024 histogram bins for 128 quantized bins, so the KL search can clip down to 1/8
+    of the observed max. TensorRT uses 2048, but onnxruntime's threshold search is pure Python
+    and cost ~0.5 s per tensor at 2048 vs ~0.2 s at 1024 on this CPU (whatever the resolution).
+    """
+    if calibration.method == "entropy":
+        return {"num_bins": 1024, "num_quantized_bins": 128}
+    if calibration.method == "percentile":
+        return {"num_bins": 2048, "percentile": calibration.percentile}
+    return {}
+
+
 def tensor_amax(
     model_path: Path,
     reader: FrameReader,
-    method: CalibrationMethod,
-    percentile: float,
+    calibration: CalibrationConfig,
     workdir: Path,
 ) -> dict[str, float]:
     """max(|min|, |max|) of every float tensor of ``model_path`` over the reader's frames."""
-    options: dict[str, Any] = {"percentile": percentile} if method == CalibrationMethod.Percentile else {}
     calibrator = create_calibrator(
         model_path,
         [],  # every node's tensors: TensorRT wants a range for each one
         augmented_model_path=str(workdir / "trt_augmented.onnx"),
-        calibrate_method=method,
-        extra_options=options,
+        calibrate_method=_METHODS[calibration.method],
+        extra_options=calibrator_options(calibration),
     )
     reader.rewind()
     calibrator.collect_data(reader)
@@ -275,8 +296,10 @@ def qdq_summary(model: onnx.ModelProto) -> dict[str, Any]:
         if node.op_type not in ("QuantizeLinear", "DequantizeLinear"):
             continue
         src = node.input[0]
-        if node.op_type == "DequantizeLinear" and src in producers and (
-            producers[src].op_type == "QuantizeLinear"
+        if (
+            node.op_type == "DequantizeLinear"
+            and src in producers
+            and (producers[src].op_type == "QuantizeLinear")
         ):
             continue  # the Q of this pair already counted the tensor
         if src in inits:
@@ -363,6 +386,11 @@ def _folded_activations(
     return out
 
 
+def _flat(values: list[np.ndarray]) -> np.ndarray:
+    arrays = [np.ravel(a).astype(np.float32, copy=False) for a in values]
+    return arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
+
+
 def activation_sqnr(
     float_path: Path, qdq_path: Path, reader: FrameReader, workdir: Path, frames: int
 ) -> dict[str, dict[str, float]]:
@@ -387,18 +415,20 @@ def activation_sqnr(
         qdq_acts = qdq_debug.collect_activations(str(qdq_aug), one)
         matching = qdq_debug.create_activation_matching(qdq_acts, float_acts)
         for name, match in matching.items():
-            pre = np.concatenate([np.ravel(a) for a in match["pre_qdq"]]).astype(np.float64)
-            post = np.concatenate([np.ravel(a) for a in match["post_qdq"]]).astype(np.float64)
+            pre = _flat(match["pre_qdq"])
+            post = _flat(match["post_qdq"])
             if name in folded:
                 pre = np.clip(pre, *folded[name])
             acc = sums.setdefault(name, [0.0, 0.0, 0.0, 0.0])
-            acc[0] += float(pre @ pre)
-            acc[1] += float((pre - post) @ (pre - post))
+            diff = pre - post
+            acc[0] += float(np.dot(pre, pre))
+            acc[1] += float(np.dot(diff, diff))
             if match.get("float"):
-                ref = np.concatenate([np.ravel(a) for a in match["float"]]).astype(np.float64)
+                ref = _flat(match["float"])
                 if ref.shape == post.shape:
-                    acc[2] += float(ref @ ref)
-                    acc[3] += float((ref - post) @ (ref - post))
+                    diff = ref - post
+                    acc[2] += float(np.dot(ref, ref))
+                    acc[3] += float(np.dot(diff, diff))
         del float_acts, qdq_acts, matching
     for path in (float_aug, qdq_aug):
         path.unlink(missing_ok=True)
@@ -447,7 +477,7 @@ def rank_nodes(
     for n in model.graph.node:
         for name in n.input:
             consumers.setdefault(name, []).append(n)
-    ranked = []
+    ranked: list[dict[str, Any]] = []
     for node in candidates:
         parts: list[tuple[float, str]] = []
         if len(node.input) > 1 and node.input[1] in weights:
@@ -499,6 +529,30 @@ class _Run:
     tmp: Path
     out: Path
 
+    @property
+    def ranges(self) -> Path:
+        return self.tmp / "ranges.json"
+
+    def calibrate(self, source: Path) -> None:
+        """Measure the activation ranges once, in onnxruntime's JSON calibration cache.
+
+        Done here rather than inside ``quantize_static`` because ``quantize_static`` passes no
+        histogram size to its calibrators, and onnxruntime's entropy default (128 bins for 128
+        quantized bins) can only ever return the full min–max range. Every fallback round then
+        reuses the file.
+        """
+        calibrator = create_calibrator(
+            source,
+            self.settings.op_types,
+            augmented_model_path=str(self.tmp / "calibration_augmented.onnx"),
+            calibrate_method=_METHODS[self.config.calibration.method],
+            extra_options=calibrator_options(self.config.calibration),
+        )
+        self.reader.rewind()
+        calibrator.collect_data(self.reader)
+        self.reader.rewind()
+        save_tensors_data(calibrator.compute_data(), self.ranges)
+
     def quantize(self, excluded: list[str]) -> Path:
         source = self.tmp / "float_input.onnx"
         model = (
@@ -507,6 +561,8 @@ class _Run:
             else self.model
         )
         onnx.save(model, str(source))
+        if not self.ranges.exists():
+            self.calibrate(source)
         self.reader.rewind()
         quantize_static(
             str(source),
@@ -519,17 +575,11 @@ class _Run:
             weight_type=self.settings.weight_type,
             nodes_to_exclude=list(excluded),
             calibrate_method=_METHODS[self.config.calibration.method],
-            extra_options={**self.settings.extra_options, **self._calib_options()},
-            # ranges are measured once and reused by every fallback round
-            calibration_cache_path=str(self.tmp / "ranges.json"),
+            extra_options=self.settings.extra_options,
+            calibration_cache_path=str(self.ranges),  # measured by calibrate()
         )
         self.reader.rewind()
         return source
-
-    def _calib_options(self) -> dict[str, Any]:
-        if self.config.calibration.method == "percentile":
-            return {"CalibPercentile": self.config.calibration.percentile}
-        return {}
 
 
 def apply(config: QuantizeConfig, ctx: StepContext) -> StepResult:
@@ -567,7 +617,11 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
         "stratify": config.calibration.stratify,
         "seed": config.calibration.seed,
         "method": config.calibration.method,
-        **({"percentile": config.calibration.percentile} if config.calibration.method == "percentile" else {}),
+        **(
+            {"percentile": config.calibration.percentile}
+            if config.calibration.method == "percentile"
+            else {}
+        ),
     }
 
     # 2. pre-processing (+ CLE, + bias correction)
@@ -578,7 +632,6 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
     if config.equalize:
         model, report = cross_layer_equalize(model)
         checks["equalization"] = {k: v for k, v in report.to_dict().items() if k != "details"}
-        _drop_unused_initializers(model)
     node_names = [n.name for n in model.graph.node]
     user_excluded, unused = _matches(config.exclude, node_names)
     if unused:
@@ -587,7 +640,9 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
             f"(node names look like {node_names[0]!r})"
         )
     quantized_nodes = [
-        n for n in model.graph.node if n.op_type in settings.op_types and n.name not in user_excluded
+        n
+        for n in model.graph.node
+        if n.op_type in settings.op_types and n.name not in user_excluded
     ]
     corrections: dict[str, np.ndarray] = {}
     if config.bias_correction:
@@ -613,9 +668,9 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
     # 3. per-tensor SQNR (always reported; the ranking for the fallback)
     act = activation_sqnr(float_input, out, reader, tmp, SQNR_FRAMES)
     wts = weight_sqnr(model, quantized_nodes, config.per_channel, settings.weight_symmetric)
+    rows: list[dict[str, Any]] = [{"tensor": k, "kind": "activation", **v} for k, v in act.items()]
     worst = sorted(
-        [{"tensor": k, "kind": "activation", **v} for k, v in act.items()]
-        + [{"tensor": k, "kind": "weight", "sqnr_db": v} for k, v in wts.items()],
+        rows + [{"tensor": k, "kind": "weight", "sqnr_db": v} for k, v in wts.items()],
         key=lambda r: r["sqnr_db"],
     )[:10]
     checks["worst_tensors_sqnr"] = _rounded(worst)
@@ -624,13 +679,19 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
     # 4. accuracy budget
     excluded = list(user_excluded)
     auto: list[dict[str, Any]] = []
-    if config.accuracy is not None:
-        auto, accuracy = _fallback(config.accuracy, ctx, run, source, model, quantized_nodes, act, wts, excluded)
+    if config.accuracy is not None or ctx.eval_frames:
+        auto, accuracy = _fallback(
+            config.accuracy, ctx, run, source, model, quantized_nodes, act, wts, excluded
+        )
         checks["accuracy"] = accuracy
         excluded += [a["node"] for a in auto]
 
     checks["excluded"] = [
-        {"pattern": p, "nodes": _matches([p], node_names)[0], "reason": "listed in quantize.exclude"}
+        {
+            "pattern": p,
+            "nodes": _matches([p], node_names)[0],
+            "reason": "listed in quantize.exclude",
+        }
         for p in config.exclude
     ] + [
         {
@@ -655,14 +716,10 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
     # 5. TensorRT's own calibration cache for the FP32 graph
     float_onnx = ctx.float_onnx_path or source
     if config.tensorrt_calibration_cache:
-        amax = tensor_amax(
-            float_onnx,
-            reader,
-            _METHODS[config.calibration.method],
-            config.calibration.percentile,
-            tmp,
+        amax = tensor_amax(float_onnx, reader, config.calibration, tmp)
+        cache = write_tensorrt_cache(
+            amax, ctx.workdir / "calibration.cache", config.tensorrt_version
         )
-        cache = write_tensorrt_cache(amax, ctx.workdir / "calibration.cache", config.tensorrt_version)
         ranges = write_dynamic_range(amax, ctx.workdir / "dynamic_range.txt")
         ctx.extra_files["calibration.cache"] = cache
         ctx.extra_files["dynamic_range.txt"] = ranges
@@ -687,7 +744,7 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
 
 
 def _fallback(
-    acc: AccuracyConfig,
+    acc: AccuracyConfig | None,
     ctx: StepContext,
     run: _Run,
     float_onnx: Path,
@@ -697,29 +754,46 @@ def _fallback(
     wts: dict[str, float],
     excluded: list[str],
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Keep the most sensitive nodes in float until the mIoU drop fits the budget."""
-    frames = ctx.eval_frames[: acc.frames] if acc.frames else ctx.eval_frames
+    """Measure the mIoU drop; with a budget, keep the most sensitive nodes in float until it fits.
+
+    Without ``accuracy`` the drop is only measured (on all eval frames) and reported.
+    """
+    frames = ctx.eval_frames[: acc.frames] if acc is not None and acc.frames else ctx.eval_frames
     if not frames:
         raise RecipeError("quantize.accuracy: there are no eval frames to measure the drop on")
     frames, images, labels = ctx.load(frames)
     names = list(ctx.class_names)
-    reference = _scores(OrtPredictor(float_onnx, threads=ctx.threads, name="float"), images, labels, names)
+    reference = _scores(
+        OrtPredictor(float_onnx, threads=ctx.threads, name="float"), images, labels, names
+    )
 
     def measure() -> Any:
-        return _scores(OrtPredictor(run.out, threads=ctx.threads, name="int8"), images, labels, names)
+        return _scores(
+            OrtPredictor(run.out, threads=ctx.threads, name="int8"), images, labels, names
+        )
 
     current = measure()
     history = [{"excluded": 0, "miou_drop_pp": _drop_pp(reference, current)}]
+    if acc is None:
+        return [], _accuracy_checks(frames, reference, current, None, history)
     ranking = rank_nodes(model, [n for n in quantized_nodes if n.name not in excluded], act, wts)
     reason = "lowest SQNR"
     if acc.method == "drop_one" and _drop_pp(reference, current) > acc.max_miou_drop:
-        ranking, reason = _drop_one(acc, run, excluded, ranking, measure, reference), "drop-one gain"
+        ranking, reason = (
+            _drop_one(acc, run, excluded, ranking, measure, reference),
+            "drop-one gain",
+        )
     auto: list[dict[str, Any]] = []
     while _drop_pp(reference, current) > acc.max_miou_drop:
         if len(auto) >= acc.max_excluded or len(auto) >= len(ranking):
+            limit = (
+                f"max_excluded {acc.max_excluded}"
+                if len(auto) >= acc.max_excluded
+                else "no quantized node left to keep in float"
+            )
             raise RecipeError(
                 f"quantize.accuracy: the mIoU drop is {_drop_pp(reference, current):.3f} pp after "
-                f"keeping {len(auto)} node(s) in float (max_excluded {acc.max_excluded}), over the "
+                f"keeping {len(auto)} node(s) in float ({limit}), over the "
                 f"budget of {acc.max_miou_drop} pp (measured on {len(frames)} eval frames against "
                 f"the float ONNX; int8 mIoU {current.miou * 100:.2f} %, float "
                 f"{reference.miou * 100:.2f} %); kept in float: "
@@ -731,21 +805,32 @@ def _fallback(
         run.quantize(excluded + [a["node"] for a in auto])
         current = measure()
         history.append({"excluded": len(auto), "miou_drop_pp": _drop_pp(reference, current)})
-    return auto, {
+    return auto, _accuracy_checks(frames, reference, current, acc, history)
+
+
+def _accuracy_checks(
+    frames: list[Any],
+    reference: Any,
+    current: Any,
+    acc: AccuracyConfig | None,
+    history: list[dict[str, Any]],
+) -> dict[str, Any]:
+    headline_drop = (
+        (reference.miou_headline - current.miou_headline) * 100.0
+        if reference.miou_headline is not None and current.miou_headline is not None
+        else None
+    )
+    return {
         "frames": len(frames),
         "reference": "float ONNX",
-        "budget_pp": acc.max_miou_drop,
+        "budget_pp": acc.max_miou_drop if acc is not None else None,
         "miou_float": reference.miou,
         "miou_int8": current.miou,
         "miou_drop_pp": _drop_pp(reference, current),
         "miou_headline_float": reference.miou_headline,
         "miou_headline_int8": current.miou_headline,
-        "miou_headline_drop_pp": (
-            (reference.miou_headline - current.miou_headline) * 100.0
-            if reference.miou_headline is not None and current.miou_headline is not None
-            else None
-        ),
-        "method": acc.method,
+        "miou_headline_drop_pp": headline_drop,
+        "method": acc.method if acc is not None else None,
         "rounds": _rounded(history),
     }
 
@@ -772,6 +857,22 @@ def _drop_one(
     return measured + ranking[len(shortlist) :]
 
 
+def _trtexec_shapes(model_path: Path) -> str:
+    """`` --shapes=image:1x3xHxW`` for a graph with a dynamic batch (trtexec needs one), else ''."""
+    graph = onnx.load(str(model_path), load_external_data=False).graph
+    inits = {i.name for i in graph.initializer}
+    parts = []
+    for inp in graph.input:
+        if inp.name in inits:
+            continue
+        dims = [
+            d.dim_value if d.HasField("dim_value") else None for d in inp.type.tensor_type.shape.dim
+        ]
+        if any(d is None for d in dims):
+            parts.append(f"{inp.name}:" + "x".join(str(d or 1) for d in dims))
+    return f" --shapes={','.join(parts)}" if parts else ""
+
+
 def _notes(
     config: QuantizeConfig, settings: Settings, out: Path, float_onnx: Path, checks: dict[str, Any]
 ) -> list[str]:
@@ -788,13 +889,14 @@ def _notes(
         )
         notes.append(
             f"TensorRT engine from the QDQ graph: trtexec --onnx={out.name} --int8 --fp16 "
-            f"--saveEngine={out.stem}.plan"
+            f"--saveEngine={out.stem}.plan{_trtexec_shapes(out)}"
         )
     if config.tensorrt_calibration_cache:
         notes.append(
             f"TensorRT engine from the FP32 graph with the calibration cache (implicit "
             f"quantization, TensorRT {config.tensorrt_version}): trtexec --onnx={float_onnx.name} "
-            f"--int8 --calib=calibration.cache --saveEngine={float_onnx.stem}.calibrated-int8.plan "
+            f"--int8 --calib=calibration.cache --saveEngine={float_onnx.stem}.calibrated-int8.plan"
+            f"{_trtexec_shapes(float_onnx)} "
             "(the cache is tied to the TensorRT version in its header)"
         )
     if config.target == "openvino":
@@ -811,16 +913,11 @@ def _drop_unused_opsets(model: onnx.ModelProto) -> None:
     (com.microsoft, nchwc, aten…); consumers such as TensorRT need not see domains no node uses.
     """
     used = {n.domain or "" for n in model.graph.node}
-    keep = [o for o in model.opset_import if (o.domain or "") in used or o.domain in ("", "ai.onnx")]
+    keep = [
+        o for o in model.opset_import if (o.domain or "") in used or o.domain in ("", "ai.onnx")
+    ]
     del model.opset_import[:]
     model.opset_import.extend(keep)
-
-
-def _drop_unused_initializers(model: onnx.ModelProto) -> None:
-    used = {name for node in model.graph.node for name in node.input}
-    keep = [i for i in model.graph.initializer if i.name in used]
-    del model.graph.initializer[:]
-    model.graph.initializer.extend(keep)
 
 
 def _r(value: float | None) -> float | None:

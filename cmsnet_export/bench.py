@@ -1,0 +1,360 @@
+"""Time an ONNX artefact on the machine it will run on, with nothing but numpy and a runtime.
+
+The report's latency is measured on the build machine; what matters is the target (an ARM64
+board in a vehicle). This module is the report's timing harness on its own: it imports only the
+standard library and numpy at import time, and the runtime (ONNX Runtime or OpenVINO) when it
+runs, so it works from an installed package with ``--no-deps`` or as this one file copied to the
+target (``python bench.py model.onnx``). The statistics are the report's
+(:func:`cmsnet_export.latency.stats`); when that module cannot be imported (its progress bar
+needs rich) an identical private copy is used. The JSON it writes carries the artefact's sha256,
+so ``cmsnet-export compare`` can put the target's latency in place of the report's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import hashlib
+import json
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+RUNTIMES = ("onnxruntime", "openvino")
+_ORT_DTYPES = {
+    "tensor(float)": np.float32,
+    "tensor(float16)": np.float16,
+    "tensor(double)": np.float64,
+    "tensor(uint8)": np.uint8,
+    "tensor(int8)": np.int8,
+    "tensor(int32)": np.int32,
+    "tensor(int64)": np.int64,
+}
+
+try:  # inside the package: the user-error type the CLI prints as one line
+    from .errors import CmsnetError
+except ImportError:  # copied alone to a target
+
+    class CmsnetError(Exception):  # type: ignore[no-redef]
+        def __init__(self, message: str, path: str | Path | None = None) -> None:
+            super().__init__(f"{path}: {message}" if path else message)
+            self.message, self.path = message, path
+
+
+def _local_stats(
+    times_ms: Sequence[float] | np.ndarray, batch: int, runtime: str, threads: int
+) -> dict[str, Any]:
+    """A copy of :func:`cmsnet_export.latency.stats` for when that module cannot be imported."""
+    t = np.asarray(times_ms, dtype=np.float64)
+    mean = float(t.mean())
+    std = float(t.std(ddof=1)) if len(t) > 1 else 0.0
+    return {
+        "runtime": runtime,
+        "threads": threads,
+        "batch": batch,
+        "iterations": len(t),
+        "mean_ms": mean,
+        "std_ms": std,
+        "std_pct": 100 * std / mean if mean else 0.0,
+        "min_ms": float(t.min()),
+        "p50_ms": float(np.percentile(t, 50)),
+        "p90_ms": float(np.percentile(t, 90)),
+        "p99_ms": float(np.percentile(t, 99)),
+        "max_ms": float(t.max()),
+        "fps": 1000.0 * batch / mean if mean else 0.0,
+        "samples_ms": [round(float(x), 3) for x in t],
+    }
+
+
+def stats_function() -> Callable[..., dict[str, Any]]:
+    try:
+        from .latency import stats
+    except ImportError:
+        return _local_stats
+    return stats
+
+
+def cpu_name() -> str:
+    """The CPU model (x86 ``model name``; on ARM the implementer/part or the board's model)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = f.read()
+    except OSError:
+        info = ""
+    for line in info.splitlines():
+        if line.startswith(("model name", "Model name")):
+            return line.split(":", 1)[1].strip()
+    fields = dict(
+        (k.strip(), v.strip()) for k, _, v in (ln.partition(":") for ln in info.splitlines()) if v
+    )
+    if "CPU implementer" in fields:
+        return f"ARM implementer {fields['CPU implementer']} part {fields.get('CPU part', '?')}"
+    return platform.processor() or platform.machine()
+
+
+def board_model() -> str | None:
+    """The board name on device-tree systems (Jetson, Raspberry Pi), which says more than the CPU."""
+    try:
+        return Path("/proc/device-tree/model").read_text(errors="replace").strip("\x00\n ") or None
+    except OSError:
+        return None
+
+
+def sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+class _Runner:
+    """One loaded model: its input description and a callable that runs a batch."""
+
+    def __init__(
+        self, path: Path, runtime: str, providers: Sequence[str] | None, threads: int
+    ) -> None:
+        self.providers: list[str] = []
+        if runtime == "onnxruntime":
+            self._load_ort(path, providers, threads)
+        elif runtime == "openvino":
+            self._load_openvino(path, providers, threads)
+        else:
+            raise CmsnetError(f"unknown runtime {runtime!r}; choose from {', '.join(RUNTIMES)}")
+
+    def _load_ort(self, path: Path, providers: Sequence[str] | None, threads: int) -> None:
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            raise CmsnetError("onnxruntime is not installed (pip install onnxruntime)") from None
+        available = ort.get_available_providers()
+        wanted = list(providers or ["CPUExecutionProvider"])
+        missing = [p for p in wanted if p not in available]
+        if missing:
+            raise CmsnetError(
+                f"execution providers {missing} are not available here (available: {available})"
+            )
+        if "CPUExecutionProvider" not in wanted:
+            wanted.append("CPUExecutionProvider")
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        try:
+            session = ort.InferenceSession(str(path), options, providers=wanted)
+        except Exception as exc:  # onnxruntime raises its own untyped errors
+            raise CmsnetError(f"ONNX Runtime cannot load the model: {exc}", path) from None
+        inp = session.get_inputs()[0]
+        self.input_name = inp.name
+        self.shape: list[int | str | None] = list(inp.shape)
+        if inp.type not in _ORT_DTYPES:
+            raise CmsnetError(f"input {inp.name!r} has unsupported type {inp.type}", path)
+        self.dtype = np.dtype(_ORT_DTYPES[inp.type])
+        self.providers = session.get_providers()
+        self.runtime = f"onnxruntime {ort.__version__} " + ",".join(self.providers)
+        name = self.input_name
+        self.run: Callable[[np.ndarray], object] = lambda x: session.run(None, {name: x})
+
+    def _load_openvino(self, path: Path, providers: Sequence[str] | None, threads: int) -> None:
+        try:
+            import openvino as ov
+        except ImportError:
+            raise CmsnetError(
+                "OpenVINO is not installed (pip install openvino, or the package's "
+                "[openvino] extra)"
+            ) from None
+        device = providers[0] if providers else "CPU"
+        core = ov.Core()
+        try:
+            model = core.read_model(str(path))
+            compiled = core.compile_model(
+                model, device, {"INFERENCE_NUM_THREADS": threads} if device == "CPU" else {}
+            )
+        except Exception as exc:  # OpenVINO raises RuntimeError subclasses for bad graphs
+            raise CmsnetError(f"OpenVINO cannot compile the model: {exc}", path) from None
+        port = compiled.inputs[0]
+        pshape = port.get_partial_shape()
+        self.input_name = port.get_any_name()
+        self.shape = [d.get_length() if d.is_static else None for d in pshape]
+        self.dtype = np.dtype(port.get_element_type().to_dtype())
+        self.providers = [device]
+        self.runtime = f"openvino {ov.get_version().split('-')[0]} {device}"
+        request = compiled.create_infer_request()
+        self.run = lambda x: request.infer({0: x})
+
+    def batch_is_static(self) -> bool:
+        return isinstance(self.shape[0], int) and self.shape[0] > 0
+
+
+def random_input(
+    shape: Sequence[int | str | None], dtype: np.dtype, batch: int, seed: int = 0
+) -> np.ndarray:
+    """Random data of the graph's input type: camera-like bytes for uint8, [-1, 1] for floats."""
+    dims = list(shape)
+    if any(not isinstance(d, int) or d <= 0 for d in dims[1:]):
+        raise CmsnetError(
+            f"the input shape {dims} has symbolic dimensions besides the batch; "
+            "export with a static input size to benchmark it"
+        )
+    full = (batch, *(int(d) for d in dims[1:]))  # type: ignore[arg-type]
+    rng = np.random.default_rng(seed)
+    if np.issubdtype(dtype, np.integer):
+        info = np.iinfo(dtype)
+        return rng.integers(max(info.min, 0), min(info.max, 255) + 1, full, dtype=dtype)
+    return rng.uniform(-1.0, 1.0, full).astype(dtype)
+
+
+def bench(
+    onnx_path: str | Path,
+    runtime: str = "onnxruntime",
+    providers: Sequence[str] | None = None,
+    iterations: int = 500,
+    warmup: int = 20,
+    batches: Sequence[int] = (1, 4),
+    threads: int = 2,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Time ``onnx_path`` at each batch size on random inputs; returns the bench record.
+
+    A graph with a static batch of 1 is timed at batch 1 only; the other batch sizes are listed
+    under ``skipped`` with the reason, not treated as an error (it is how TensorRT-bound
+    artefacts are exported).
+    """
+    path = Path(onnx_path)
+    if not path.is_file():
+        raise CmsnetError("ONNX file not found", path)
+    if iterations < 1 or warmup < 0:
+        raise CmsnetError("iterations must be ≥ 1 and warmup ≥ 0")
+    if not batches or any(b < 1 for b in batches):
+        raise CmsnetError(f"batch sizes must be ≥ 1, got {list(batches)}")
+    stats = stats_function()
+    runner = _Runner(path, runtime, providers, threads)
+    latency: dict[str, dict[str, Any]] = {}
+    skipped: dict[str, str] = {}
+    for batch in sorted(set(batches)):
+        if runner.batch_is_static() and runner.shape[0] != batch:
+            skipped[str(batch)] = (
+                f"not timed: the graph has a static batch of {runner.shape[0]} "
+                "(export with dynamic_batch: true to time other batch sizes)"
+            )
+            continue
+        x = random_input(runner.shape, runner.dtype, batch, seed)
+        for _ in range(warmup):
+            runner.run(x)
+        samples = []
+        for _ in range(iterations):
+            start = time.perf_counter()
+            runner.run(x)
+            samples.append((time.perf_counter() - start) * 1000)
+        latency[str(batch)] = stats(samples, batch, runner.runtime, threads)
+    return {
+        "kind": "cmsnet-bench",
+        "version": 1,
+        "artifact": str(path),
+        "artifact_sha256": sha256(path),
+        "artifact_bytes": path.stat().st_size,
+        "runtime": runner.runtime,
+        "threads": threads,
+        "iterations": iterations,
+        "warmup": warmup,
+        "input": {
+            "name": runner.input_name,
+            "dtype": str(runner.dtype),
+            "shape": [d if isinstance(d, int) else "batch" for d in runner.shape],
+        },
+        "device": {
+            "cpu": cpu_name(),
+            "board": board_model(),
+            "machine": platform.machine(),
+            "hostname": platform.node(),
+            "system": f"{platform.system()} {platform.release()}",
+            "cores": os.cpu_count(),
+            "providers": runner.providers,
+            "python": platform.python_version(),
+            "numpy": np.__version__,
+        },
+        "latency": latency,
+        "skipped": skipped,
+        "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+def default_output(result: dict[str, Any]) -> Path:
+    """``<artefact stem>.bench-<host>.json`` in the current folder (one file per device)."""
+    host = "".join(c if c.isalnum() or c in "-_" else "_" for c in result["device"]["hostname"])
+    return Path(f"{Path(result['artifact']).stem}.bench-{host or 'unknown'}.json")
+
+
+def write_bench(result: dict[str, Any], out: str | Path | None = None) -> Path:
+    path = Path(out) if out is not None else default_output(result)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=2), encoding="utf-8")
+    return path
+
+
+def summary_lines(result: dict[str, Any]) -> list[str]:
+    """One line per batch size (and per skipped one), for terminals."""
+    lines = [
+        f"{result['artifact']} on {result['device']['cpu']} — {result['runtime']}, {result['threads']} threads"
+    ]
+    for batch, s in result["latency"].items():
+        lines.append(
+            f"batch {batch}: {s['mean_ms']:.2f} ms ± {s['std_pct']:.1f} % "
+            f"(p50 {s['p50_ms']:.2f}, p99 {s['p99_ms']:.2f}), {s['fps']:.1f} FPS, {s['iterations']} runs"
+        )
+    for batch, why in result["skipped"].items():
+        lines.append(f"batch {batch}: {why}")
+    return lines
+
+
+def parse_batches(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.replace(" ", "").split(",") if v]
+    except ValueError:
+        raise CmsnetError(f"expected batch sizes such as 1,4, got {text!r}") from None
+    if not values or any(v < 1 for v in values):
+        raise CmsnetError(f"batch sizes must be ≥ 1, got {text!r}")
+    return values
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m cmsnet_export.bench`` / ``python bench.py``: the CLI without typer or rich."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
+    parser.add_argument("artifact", type=Path)
+    parser.add_argument("--runtime", choices=RUNTIMES, default="onnxruntime")
+    parser.add_argument(
+        "--providers", default="", help="comma-separated, e.g. CUDAExecutionProvider"
+    )
+    parser.add_argument("--iterations", type=int, default=500)
+    parser.add_argument("--warmup", type=int, default=20)
+    parser.add_argument("--batches", default="1,4")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args(argv)
+    try:
+        result = bench(
+            args.artifact,
+            args.runtime,
+            [p for p in args.providers.split(",") if p] or None,
+            args.iterations,
+            args.warmup,
+            parse_batches(args.batches),
+            args.threads,
+        )
+        out = write_bench(result, args.out)
+    except CmsnetError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print("\n".join(summary_lines(result)))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,266 @@
+"""Does the artefact give the same labels in every runtime it may be deployed with?
+
+Like Polygraphy's backend comparison: the same eval frames go through ONNX Runtime on the CPU
+(the runtime the report measured, so the reference here) and through every other runtime present
+on this machine — OpenVINO on the CPU when the ``openvino`` package is installed, ONNX Runtime's
+CUDA and TensorRT execution providers when this onnxruntime build has them. Each runtime's labels
+are compared pixel by pixel with the reference's. A converter or kernel bug (an op OpenVINO
+fuses differently, a TensorRT precision fallback) shows up as disagreement long before anyone
+looks at mIoU, so the agreement has a threshold and falling below it fails the check.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .bench import sha256
+from .data.kamino import load_frames, normalise_batch
+from .data.labelme import CLASSES
+from .data.sample import resolve_data
+from .errors import CmsnetError
+from .latency import time_interleaved
+from .metrics import ConfusionMatrix, scores
+from .runtimes import OrtPredictor, to_labels
+
+REFERENCE = "onnxruntime-cpu"
+#: Every runtime the check knows, in the order they are reported.
+RUNTIMES: tuple[str, ...] = (
+    REFERENCE,
+    "openvino-cpu",
+    "onnxruntime-cuda",
+    "onnxruntime-tensorrt",
+)
+_ORT_PROVIDERS = {
+    "onnxruntime-cuda": ["CUDAExecutionProvider"],
+    "onnxruntime-tensorrt": ["TensorrtExecutionProvider", "CUDAExecutionProvider"],
+}
+
+
+class OpenVinoPredictor:
+    """An ONNX file compiled by OpenVINO; the same interface as :class:`OrtPredictor`."""
+
+    def __init__(self, path: str | Path, threads: int = 2, device: str = "CPU") -> None:
+        import openvino as ov
+
+        core = ov.Core()
+        try:
+            compiled = core.compile_model(
+                core.read_model(str(path)),
+                device,
+                {"INFERENCE_NUM_THREADS": threads} if device == "CPU" else {},
+            )
+        except Exception as exc:  # OpenVINO raises RuntimeError subclasses for graphs it rejects
+            raise CmsnetError(f"OpenVINO cannot compile the model: {exc}", path) from None
+        self.name = f"openvino-{device.lower()}"
+        self.version = ov.get_version().split("-")[0]
+        port = compiled.inputs[0]
+        self.uint8_input = port.get_element_type() == ov.Type.u8
+        first = port.get_partial_shape()[0]
+        self.batch_dim: int | str = first.get_length() if first.is_static else "batch"
+        self._request = compiled.create_infer_request()
+
+    def prepare(self, frames: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(frames) if self.uint8_input else normalise_batch(frames)
+
+    def raw(self, batch: np.ndarray) -> np.ndarray:
+        result = self._request.infer({0: batch})
+        return np.asarray(next(iter(result.values())))
+
+    def __call__(self, frames: np.ndarray) -> np.ndarray:
+        if self.batch_dim == 1 and len(frames) > 1:
+            return np.concatenate([self(frames[i : i + 1]) for i in range(len(frames))])
+        return to_labels(self.raw(self.prepare(frames)), frames.shape[1:3])
+
+
+def available_runtimes() -> dict[str, str | None]:
+    """Each known runtime → ``None`` when usable here, else why not (for the report)."""
+    import onnxruntime as ort
+
+    providers = ort.get_available_providers()
+    out: dict[str, str | None] = {REFERENCE: None}
+    try:
+        import openvino  # noqa: F401
+    except ImportError:
+        out["openvino-cpu"] = (
+            "the openvino package is not installed (pip install 'cmsnet-export[openvino]')"
+        )
+    else:
+        out["openvino-cpu"] = None
+    for name, wanted in _ORT_PROVIDERS.items():
+        missing = [p for p in wanted if p not in providers]
+        out[name] = (
+            f"this onnxruntime build has no {missing[0]} (installed providers: {', '.join(providers)})"
+            if missing
+            else None
+        )
+    return out
+
+
+def make_predictor(name: str, path: Path, threads: int) -> Any:
+    if name == "openvino-cpu":
+        return OpenVinoPredictor(path, threads)
+    predictor = OrtPredictor(path, threads=threads, providers=_ORT_PROVIDERS.get(name), name=name)
+    if name != REFERENCE:
+        used = predictor.session.get_providers()
+        if used[0] != _ORT_PROVIDERS[name][0]:
+            raise CmsnetError(f"{name}: ONNX Runtime fell back to {used[0]}", path)
+    return predictor
+
+
+def runtime_description(name: str, predictor: Any) -> str:
+    if isinstance(predictor, OpenVinoPredictor):
+        return f"openvino {predictor.version} CPU"
+    import onnxruntime as ort
+
+    return f"onnxruntime {ort.__version__} " + ",".join(predictor.session.get_providers())
+
+
+def graph_input_size(predictor: OrtPredictor, path: Path) -> tuple[int, int]:
+    shape = predictor.session.get_inputs()[0].shape
+    dims = shape[1:3] if predictor.uint8_input else shape[2:4]
+    if not all(isinstance(d, int) for d in dims):
+        raise CmsnetError("the graph has no static input size; give the size to check at", path)
+    return int(dims[0]), int(dims[1])
+
+
+def agreement_report(
+    predictions: dict[str, list[np.ndarray]],
+    raws: dict[str, list[np.ndarray]],
+    labels: np.ndarray,
+    threshold: float,
+    class_names: Sequence[str] = CLASSES,
+    reference: str = REFERENCE,
+) -> tuple[dict[str, dict[str, Any]], list[str]]:
+    """Per runtime: pixel agreement with ``reference`` (overall and worst frame), the largest raw
+    output difference when outputs are floats, and mIoU against the ground truth; plus one failure
+    message per runtime below ``threshold``.
+    """
+    ref = predictions[reference]
+    out: dict[str, dict[str, Any]] = {}
+    failures = []
+    for name, preds in predictions.items():
+        per_frame = [float((p == r).mean()) for p, r in zip(preds, ref, strict=True)]
+        pixels = [p.size for p in preds]
+        agreement = float(np.dot(per_frame, pixels) / max(1, sum(pixels)))
+        cm = ConfusionMatrix(len(class_names))
+        for p, lb in zip(preds, labels, strict=True):
+            cm.update(lb, p)
+        diff = None
+        if name in raws and all(
+            np.issubdtype(a.dtype, np.floating) and a.shape == b.shape
+            for a, b in zip(raws[name], raws[reference], strict=True)
+        ):
+            diff = max(
+                float(np.max(np.abs(a.astype(np.float64) - b.astype(np.float64))))
+                for a, b in zip(raws[name], raws[reference], strict=True)
+            )
+        passed = agreement >= threshold
+        out[name] = {
+            "agreement": agreement,
+            "min_frame_agreement": min(per_frame) if per_frame else None,
+            "max_abs_diff": diff,
+            "miou": scores(cm, class_names).miou,
+            "passed": passed,
+        }
+        if not passed:
+            failures.append(
+                f"{name} agrees with {reference} on {100 * agreement:.3f} % of pixels, below the "
+                f"threshold {100 * threshold:.3f} % (worst frame {100 * min(per_frame):.3f} %)"
+            )
+    return out, failures
+
+
+def check(
+    onnx_path: str | Path,
+    data_root: Path | None,
+    frames: int = 8,
+    runtimes: Sequence[str] | None = None,
+    threshold: float = 0.995,
+    iterations: int = 5,
+    threads: int = 2,
+    split: str = "test",
+    size: tuple[int, int] | None = None,
+    log: Callable[[str], None] = lambda _: None,
+) -> dict[str, Any]:
+    """Run the artefact in every runtime present (or those in ``runtimes``) on the same frames.
+
+    Returns the agreement, mIoU and latency of each runtime, the runtimes that are not available
+    and why, and ``passed`` (every runtime's agreement ≥ ``threshold``; ``failures`` says which
+    were not). The reference, ONNX Runtime CPU, is checked too, so a threshold above 1 always
+    fails (a way to test the failure path).
+    """
+    path = Path(onnx_path)
+    if not path.is_file():
+        raise CmsnetError("ONNX file not found", path)
+    if frames < 1 or iterations < 1:
+        raise CmsnetError("frames and iterations must be ≥ 1")
+    present = available_runtimes()
+    if runtimes:
+        unknown = [r for r in runtimes if r not in RUNTIMES]
+        if unknown:
+            raise CmsnetError(f"unknown runtimes {unknown}; known: {', '.join(RUNTIMES)}")
+        absent = [f"{r} ({present[r]})" for r in runtimes if present[r]]
+        if absent:
+            raise CmsnetError(f"requested runtimes are not available here: {'; '.join(absent)}")
+        chosen = [r for r in RUNTIMES if r in runtimes or r == REFERENCE]
+    else:
+        chosen = [r for r in RUNTIMES if present[r] is None]
+    predictors = {REFERENCE: make_predictor(REFERENCE, path, threads)}
+    broken: dict[str, str] = {}
+    for name in chosen[1:]:
+        try:
+            predictors[name] = make_predictor(name, path, threads)
+        except CmsnetError as exc:
+            # a runtime that cannot load the artefact is a finding of the check, not a usage error
+            broken[name] = exc.message
+    size = size or graph_input_size(predictors[REFERENCE], path)
+    data = resolve_data(data_root)
+    kept, images, labels = load_frames(data.split(split)[:frames], size, warn=log)
+    log(f"checking {len(kept)} frames at {size[0]}×{size[1]} in {', '.join(predictors)}")
+    predictions: dict[str, list[np.ndarray]] = {n: [] for n in predictors}
+    raws: dict[str, list[np.ndarray]] = {n: [] for n in predictors}
+    for i in range(len(kept)):
+        for name, p in predictors.items():
+            raw = np.asarray(p.raw(p.prepare(images[i : i + 1])))
+            raws[name].append(raw)
+            predictions[name].append(to_labels(raw, size)[0])
+    results, failures = agreement_report(predictions, raws, labels, threshold)
+    timed = time_interleaved(
+        {n: (p.raw, runtime_description(n, p)) for n, p in predictors.items()},
+        {n: p.prepare(images[:1]) for n, p in predictors.items()},
+        batch=1,
+        iterations=iterations,
+        warmup=1,
+        threads=threads,
+    )
+    for name in predictors:
+        results[name]["runtime"] = timed[name]["runtime"]
+        results[name]["latency"] = timed[name]
+    for name, message in broken.items():
+        results[name] = {"error": message, "passed": False}
+        failures.append(f"{name} cannot run the artefact: {message}")
+    notes = []
+    if len(predictors) == 1:
+        notes.append(
+            "only ONNX Runtime CPU is present here, so no other runtime was compared; install "
+            "openvino (the [openvino] extra) or onnxruntime-gpu for a real comparison"
+        )
+    return {
+        "artifact": str(path),
+        "artifact_sha256": sha256(path),
+        "data": data.source,
+        "split": split,
+        "frames": [f.rel for f in kept],
+        "input_size": list(size),
+        "threshold": threshold,
+        "reference": REFERENCE,
+        "runtimes": results,
+        "unavailable": {n: why for n, why in present.items() if why and n not in predictors},
+        "passed": not failures,
+        "failures": failures,
+        "notes": notes,
+    }

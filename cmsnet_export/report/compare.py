@@ -1,0 +1,526 @@
+"""Compare artefacts: one table of every report, the Pareto front, and a choice under constraints.
+
+The question a person brings is "which variant do I deploy?": the fastest one that stays within
+an accuracy budget, or the most accurate one that reaches a frame rate. :func:`compare` answers it
+and, because a choice nobody can check is not trusted, says why every other variant lost.
+
+Latency is only comparable when it was measured alike, so reports timed on different CPUs,
+runtimes or thread counts are refused unless the caller explicitly allows mixing. A bench JSON
+(``cmsnet-export bench`` on the target) replaces a report's latency when its ``artifact_sha256``
+matches, so artefacts can be ranked by their speed on the device they will run on.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..errors import CmsnetError
+from .markdown import num, pct, table
+
+
+@dataclass(frozen=True)
+class SortKey:
+    """One way to rank artefacts: which row field, whether higher is better, how it is shown."""
+
+    field: str
+    higher_is_better: bool
+    label: str
+    digits: int  # values equal at this many decimals (as displayed) are a tie
+    scale: float = 1.0  # display scale (mIoU is stored 0–1, shown in %)
+
+    def display(self, value: float | None) -> str:
+        return "–" if value is None else f"{value * self.scale:.{self.digits}f}"
+
+    def rounded(self, value: float | None) -> float | None:
+        return None if value is None else round(value * self.scale, self.digits)
+
+
+SORT_KEYS: dict[str, SortKey] = {
+    "fps": SortKey("fps_1", True, "FPS at batch 1", 1),
+    "miou": SortKey("miou", True, "mIoU %", 2, 100.0),
+    "drop": SortKey("miou_drop_pp", False, "mIoU drop pp", 2),
+    "size": SortKey("bytes", False, "size (bytes)", 0),
+    "macs": SortKey("macs", False, "MACs", 0),
+    "params": SortKey("params", False, "params", 0),
+    "speedup": SortKey("speedup", True, "speedup", 2),
+}
+#: After the chosen key, ties are broken by these (skipping the chosen one), then by name.
+TIE_BREAKS: tuple[str, ...] = ("fps", "miou", "size")
+#: The scale of an mIoU-drop miss when judging which constraint is closest: a miss of 0.5 pp
+#: against a 0.2 pp budget is not "250 % off" in any useful sense, so budgets below 1 pp count
+#: as 1 pp.
+DROP_SCALE_PP = 1.0
+
+
+# --- loading --------------------------------------------------------------------------------------
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise CmsnetError("file not found", path) from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CmsnetError(f"cannot read JSON ({exc})", path) from None
+    if not isinstance(data, dict):
+        raise CmsnetError("expected a JSON object", path)
+    return data
+
+
+def is_bench(data: Mapping[str, Any]) -> bool:
+    return data.get("kind") == "cmsnet-bench" or (
+        "accuracy" not in data and "device" in data and "latency" in data
+    )
+
+
+def load_inputs(
+    paths: Iterable[str | Path],
+) -> tuple[list[tuple[Path, dict[str, Any]]], list[tuple[Path, dict[str, Any]]]]:
+    """Reports and bench results from files or folders.
+
+    A folder stands for its ``report.json``, or, if it has none, for every ``*/report.json``
+    one level down (an ``artifacts/`` folder of many recipes).
+    """
+    files: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            if (p / "report.json").is_file():
+                files.append(p / "report.json")
+            else:
+                found = sorted(p.glob("*/report.json"))
+                if not found:
+                    raise CmsnetError("folder holds no report.json", p)
+                files += found
+        else:
+            files.append(p)
+    reports, benches = [], []
+    for f in files:
+        data = _read_json(f)
+        if is_bench(data):
+            if not data.get("artifact_sha256") or not isinstance(data.get("latency"), dict):
+                raise CmsnetError("bench JSON without artifact_sha256 or latency", f)
+            benches.append((f, data))
+        elif "accuracy" in data and "latency" in data:
+            reports.append((f, data))
+        else:
+            raise CmsnetError(
+                "neither a report.json (no 'accuracy') nor a bench JSON (no 'device')", f
+            )
+    if not reports:
+        raise CmsnetError("no report.json among the inputs (bench files alone have no accuracy)")
+    return reports, benches
+
+
+# --- rows -----------------------------------------------------------------------------------------
+
+
+def device_description(bench: Mapping[str, Any]) -> str:
+    """How a bench run's machine is named in the table: CPU (or board), architecture, host."""
+    d = bench.get("device") or {}
+    what = d.get("board") or d.get("cpu") or "unknown device"
+    extra = ", ".join(str(x) for x in (d.get("machine"), d.get("hostname")) if x)
+    return f"{what} ({extra})" if extra else str(what)
+
+
+def _latency_runtime(latency: Mapping[str, Any]) -> str | None:
+    s = latency.get("1") or next(iter(latency.values()), None) or {}
+    return s.get("runtime")
+
+
+def make_row(
+    path: Path, report: Mapping[str, Any], bench: tuple[Path, Mapping[str, Any]] | None = None
+) -> dict[str, Any]:
+    """One table row from a report (and the bench run on its artefact, if any)."""
+    acc = report.get("accuracy") or {}
+    model = report.get("model") or {}
+    env = report.get("environment") or {}
+    if bench is not None:
+        bench_path, b = bench
+        latency = b.get("latency") or {}
+        machine = (
+            (b.get("device") or {}).get("cpu"),
+            b.get("threads"),
+            _latency_runtime(latency) or b.get("runtime"),
+        )
+        measured_on = device_description(b)
+    else:
+        bench_path = None
+        latency = (report.get("latency") or {}).get("artifact") or {}
+        machine = (env.get("cpu"), env.get("threads"), _latency_runtime(latency))
+        measured_on = None
+    drops = {tag: d for tag, d in (acc.get("per_condition_drop_pp") or {}).items() if d is not None}
+    worst = max(sorted(drops), key=lambda t: drops[t]) if drops else None
+    b1 = latency.get("1") or {}
+    b4 = latency.get("4") or {}
+    std_src = b1 or next(iter(latency.values()), None) or {}
+    return {
+        "name": str(report.get("name") or path.parent.name),
+        "path": str(path),
+        "bench": str(bench_path) if bench_path else None,
+        "arrangement": model.get("arrangement"),
+        "steps": " → ".join(s.get("name", "?") for s in report.get("steps") or []),
+        "precision": report.get("precision"),
+        "params": model.get("params_keras", model.get("params")),
+        "macs": model.get("macs_artifact_onnx", model.get("macs")),
+        "bytes": report.get("artifact_bytes"),
+        "sha256": report.get("artifact_sha256"),
+        "miou": (acc.get("artifact") or {}).get("miou"),
+        "reference_miou": (acc.get("reference") or {}).get("miou"),
+        "miou_drop_pp": acc.get("miou_drop_pp"),
+        "worst_condition": worst,
+        "worst_drop_pp": drops.get(worst) if worst else None,
+        "fps_1": b1.get("fps"),
+        "fps_4": b4.get("fps"),
+        "std_pct": std_src.get("std_pct"),
+        # the report's own interleaved artefact-vs-PyTorch ratio, on the report's machine
+        "speedup": report.get("speedup"),
+        "measured_on": measured_on,
+        "machine": {"cpu": machine[0], "threads": machine[1], "runtime": machine[2]},
+        "pareto": False,
+        "dominated_by": [],
+    }
+
+
+def _unique_names(rows: list[dict[str, Any]]) -> None:
+    """Two reports of one recipe (say, two output folders) get their folder added to the name."""
+    seen: dict[str, int] = {}
+    for r in rows:
+        seen[r["name"]] = seen.get(r["name"], 0) + 1
+    for r in rows:
+        if seen[r["name"]] > 1:
+            r["name"] = f"{r['name']}@{Path(r['path']).parent.parent.name}"
+    counts: dict[str, int] = {}
+    for r in rows:
+        counts[r["name"]] = counts.get(r["name"], 0) + 1
+        if counts[r["name"]] > 1:
+            r["name"] = f"{r['name']}#{counts[r['name']]}"
+
+
+def match_benches(
+    reports: Sequence[tuple[Path, Mapping[str, Any]]],
+    benches: Sequence[tuple[Path, Mapping[str, Any]]],
+) -> tuple[dict[int, tuple[Path, Mapping[str, Any]]], list[str]]:
+    """Which bench run belongs to which report (by artefact sha256), and notes on the rest."""
+    by_sha: dict[str, list[int]] = {}
+    for i, (_, r) in enumerate(reports):
+        by_sha.setdefault(str(r.get("artifact_sha256")), []).append(i)
+    matched: dict[int, tuple[Path, Mapping[str, Any]]] = {}
+    notes = []
+    for path, b in benches:
+        idx = by_sha.get(str(b["artifact_sha256"]))
+        if not idx:
+            notes.append(
+                f"{path}: artefact sha256 {str(b['artifact_sha256'])[:12]}… matches no report; ignored"
+            )
+            continue
+        for i in idx:
+            if i in matched:
+                raise CmsnetError(
+                    f"two bench files for the same artefact ({matched[i][0]} and {path}); "
+                    "compare one device at a time",
+                    path,
+                )
+            matched[i] = (path, b)
+    return matched, notes
+
+
+def mark_pareto(rows: list[dict[str, Any]]) -> None:
+    """Pareto front on (artefact mIoU, FPS at batch 1), both higher-is-better.
+
+    A row is dominated when another is at least as good on both and better on one; rows missing
+    either number are neither on the front nor dominating.
+    """
+    placed = [r for r in rows if r.get("miou") is not None and r.get("fps_1") is not None]
+    for r in rows:
+        r["pareto"], r["dominated_by"] = False, []
+    for r in placed:
+        r["dominated_by"] = [
+            o["name"]
+            for o in placed
+            if o is not r
+            and o["miou"] >= r["miou"]
+            and o["fps_1"] >= r["fps_1"]
+            and (o["miou"] > r["miou"] or o["fps_1"] > r["fps_1"])
+        ]
+        r["pareto"] = not r["dominated_by"]
+
+
+def check_machines(rows: Sequence[Mapping[str, Any]], allow_mixed: bool) -> list[str]:
+    """Refuse to rank latencies measured differently; with ``allow_mixed``, say so instead."""
+    groups: dict[tuple[Any, ...], list[str]] = {}
+    for r in rows:
+        m = r["machine"]
+        groups.setdefault((m["cpu"], m["threads"], m["runtime"]), []).append(r["name"])
+    if len(groups) <= 1:
+        return []
+    described = "; ".join(
+        f"{', '.join(names)}: {cpu or '?'}, {threads if threads is not None else '?'} threads, "
+        f"{runtime or '?'}"
+        for (cpu, threads, runtime), names in groups.items()
+    )
+    if not allow_mixed:
+        raise CmsnetError(
+            "the reports were timed on different machines, runtimes or thread counts, so their "
+            f"FPS cannot be ranked ({described}); re-time them alike (cmsnet-export bench) or "
+            "pass --allow-mixed"
+        )
+    return [
+        f"MIXED MEASUREMENTS (--allow-mixed): FPS are not comparable across groups: {described}"
+    ]
+
+
+# --- the choice -------------------------------------------------------------------------------------
+
+
+def _rank_key(row: Mapping[str, Any], sort: str) -> tuple[Any, ...]:
+    parts: list[Any] = []
+    for name in (sort, *(k for k in TIE_BREAKS if k != sort)):
+        key = SORT_KEYS[name]
+        v = key.rounded(row.get(key.field))
+        parts += [v is None, 0.0 if v is None else (-v if key.higher_is_better else v)]
+    parts.append(row["name"])
+    return tuple(parts)
+
+
+def _failures(
+    row: Mapping[str, Any], min_fps: float | None, max_drop: float | None
+) -> dict[str, dict[str, Any]]:
+    """Each constraint the row fails: what it has, how far off, and the miss relative to the limit."""
+    out: dict[str, dict[str, Any]] = {}
+    if min_fps is not None:
+        fps = row.get("fps_1")
+        if fps is None:
+            out["min_fps"] = {
+                "text": f"fails --min-fps {min_fps:g}: no batch-1 latency",
+                "rel": math.inf,
+            }
+        elif fps < min_fps:
+            out["min_fps"] = {
+                "text": f"fails --min-fps {min_fps:g}: {fps:.1f} FPS ({min_fps - fps:.1f} FPS short)",
+                "rel": (min_fps - fps) / min_fps if min_fps > 0 else math.inf,
+                "value": fps,
+            }
+    if max_drop is not None:
+        drop = row.get("miou_drop_pp")
+        if drop is None:
+            out["max_miou_drop"] = {
+                "text": f"fails --max-miou-drop {max_drop:g}: no mIoU drop in the report",
+                "rel": math.inf,
+            }
+        elif drop > max_drop:
+            out["max_miou_drop"] = {
+                "text": (
+                    f"fails --max-miou-drop {max_drop:g}: drops {drop:.2f} pp "
+                    f"({drop - max_drop:.2f} pp over)"
+                ),
+                "rel": (drop - max_drop) / max(abs(max_drop), DROP_SCALE_PP),
+                "value": drop,
+            }
+    return out
+
+
+def _first_difference(a: Mapping[str, Any], b: Mapping[str, Any], sort: str) -> str:
+    """Why ``a`` ranks above ``b`` once they tie on ``sort``: the first tie-break that differs."""
+    for name in (k for k in TIE_BREAKS if k != sort):
+        key = SORT_KEYS[name]
+        va, vb = key.rounded(a.get(key.field)), key.rounded(b.get(key.field))
+        if va != vb:
+            better = ("higher" if key.higher_is_better else "smaller") if va is not None else ""
+            return (
+                f"{better} {key.label} ({key.display(a.get(key.field))} vs "
+                f"{key.display(b.get(key.field))})"
+            ).strip()
+    return "name (alphabetical), as every other key is equal too"
+
+
+def decide(
+    rows: Sequence[dict[str, Any]],
+    min_fps: float | None = None,
+    max_miou_drop: float | None = None,
+    sort: str = "fps",
+) -> dict[str, Any]:
+    """Rank the rows, name the best feasible one, and give every other row its reason for losing.
+
+    Mutates each row: ``rank`` (1 = best by ``sort``), ``feasible`` and ``verdict``.
+    """
+    if sort not in SORT_KEYS:
+        raise CmsnetError(f"unknown sort key {sort!r}; choose from {', '.join(SORT_KEYS)}")
+    key = SORT_KEYS[sort]
+    ranked = sorted(rows, key=lambda r: _rank_key(r, sort))
+    fails = {r["name"]: _failures(r, min_fps, max_miou_drop) for r in ranked}
+    feasible = [r for r in ranked if not fails[r["name"]] and r.get(key.field) is not None]
+    constraints = {"min_fps": min_fps, "max_miou_drop": max_miou_drop}
+    stated = " and ".join(
+        f"--{k.replace('_', '-')} {v:g}" for k, v in constraints.items() if v is not None
+    )
+    for i, r in enumerate(ranked, start=1):
+        r["rank"] = i
+        r["feasible"] = not fails[r["name"]]
+    decision: dict[str, Any] = {
+        "constraints": constraints,
+        "sort": sort,
+        "best": None,
+        "tie": None,
+        "closest": None,
+        "lost": {},
+        "summary": [],
+    }
+    if not feasible:
+        decision["summary"].append(
+            f"No variant satisfies {stated}."
+            if stated
+            else f"No variant has a {key.label} value to rank by."
+        )
+        closest = _closest(ranked, fails)
+        if closest:
+            decision["closest"] = closest
+            decision["summary"].append(closest["text"])
+        for r in ranked:
+            r["verdict"] = "; ".join(f["text"] for f in fails[r["name"]].values()) or (
+                f"no {key.label}"
+            )
+            decision["lost"][r["name"]] = r["verdict"]
+        return decision
+
+    best = feasible[0]
+    decision["best"] = best["name"]
+    value = key.display(best.get(key.field))
+    decision["summary"].append(
+        f"Best{' satisfying ' + stated if stated else ''} by {key.label}: {best['name']} "
+        f"({value}; mIoU {pct(best.get('miou'))} %, drop {num(best.get('miou_drop_pp'))} pp, "
+        f"{num(best.get('fps_1'), '.1f')} FPS at batch 1"
+        f"{', measured on ' + best['measured_on'] if best.get('measured_on') else ''})."
+    )
+    tied = [
+        r for r in feasible if key.rounded(r.get(key.field)) == key.rounded(best.get(key.field))
+    ]
+    if len(tied) > 1:
+        others = ", ".join(r["name"] for r in tied[1:])
+        decision["tie"] = (
+            f"{best['name']} ties {others} on {key.label} ({value}); chosen by "
+            f"{_first_difference(best, tied[1], sort)}."
+        )
+        decision["summary"].append(decision["tie"])
+    best["verdict"] = "best"
+    names_feasible = {r["name"] for r in feasible}
+    for r in ranked:
+        if r is best:
+            continue
+        f = fails[r["name"]]
+        if f:
+            why = "; ".join(x["text"] for x in f.values())
+        elif r.get(key.field) is None:
+            why = f"no {key.label} to rank by"
+        else:
+            dominators = [n for n in r["dominated_by"] if n in names_feasible]
+            if dominators:
+                by = best["name"] if best["name"] in dominators else dominators[0]
+                o = next(x for x in ranked if x["name"] == by)
+                why = (
+                    f"dominated by {by} (mIoU {pct(o['miou'])} % vs {pct(r['miou'])} %, "
+                    f"{o['fps_1']:.1f} vs {r['fps_1']:.1f} FPS)"
+                )
+            elif r in tied:
+                why = (
+                    f"ties {best['name']} on {key.label} ({value}) but lost the tie-break: "
+                    f"{best['name']} has {_first_difference(best, r, sort)}"
+                )
+            else:
+                worse = "lower" if key.higher_is_better else "larger"
+                why = (
+                    f"satisfies the constraints but has {worse} {key.label} than {best['name']} "
+                    f"({key.display(r.get(key.field))} vs {value})"
+                )
+        r["verdict"] = why
+        decision["lost"][r["name"]] = why
+    return decision
+
+
+def _closest(
+    ranked: Sequence[Mapping[str, Any]], fails: Mapping[str, Mapping[str, Mapping[str, Any]]]
+) -> dict[str, Any] | None:
+    """The variant needing the smallest relaxation to become feasible, and of which constraint.
+
+    Misses are relative to the limit (FPS short / min FPS; drop over / max(budget, 1 pp)), summed
+    over the constraints a variant fails; ties go to the better-ranked variant.
+    """
+    scored = [
+        (sum(f["rel"] for f in fails[r["name"]].values()), i, r)
+        for i, r in enumerate(ranked)
+        if fails[r["name"]]
+    ]
+    scored = [s for s in scored if math.isfinite(s[0])]
+    if not scored:
+        return None
+    _, _, r = min(scored, key=lambda s: (s[0], s[1]))
+    failed = fails[r["name"]]
+    relax = []
+    for name, f in failed.items():
+        if name == "min_fps":
+            relax.append(f"--min-fps to {math.floor(f['value'] * 10) / 10:g}")
+        else:
+            relax.append(f"--max-miou-drop to {math.ceil(f['value'] * 100) / 100:g}")
+    met = [n for n in ("min_fps", "max_miou_drop") if n not in failed]
+    met_text = (
+        f"meets --{met[0].replace('_', '-')} and " if len(met) == 1 and len(failed) == 1 else ""
+    )
+    which = " and ".join(f"--{n.replace('_', '-')}" for n in failed)
+    text = (
+        f"Closest to being met: {which}, by {r['name']}, which {met_text}"
+        + "; ".join(f["text"].split(": ", 1)[1] for f in failed.values())
+        + f"; relaxing {' and '.join(relax)} would admit it."
+    )
+    return {"name": r["name"], "constraints": list(failed), "text": text}
+
+
+# --- entry point ------------------------------------------------------------------------------------
+
+
+def compare(
+    paths: Iterable[str | Path],
+    min_fps: float | None = None,
+    max_miou_drop: float | None = None,
+    sort: str = "fps",
+    allow_mixed: bool = False,
+) -> dict[str, Any]:
+    """Load reports (and bench files), build the table, mark the Pareto front, and decide.
+
+    Returns ``{"rows": [...] (ranked), "decision": {...}, "notes": [...]}``; ``decision["summary"]``
+    holds the sentences to show, ``decision["lost"]`` maps every other variant to its reason.
+    """
+    if sort not in SORT_KEYS:
+        raise CmsnetError(f"unknown sort key {sort!r}; choose from {', '.join(SORT_KEYS)}")
+    reports, benches = load_inputs(paths)
+    matched, notes = match_benches(reports, benches)
+    rows = [make_row(p, r, matched.get(i)) for i, (p, r) in enumerate(reports)]
+    _unique_names(rows)
+    notes += check_machines(rows, allow_mixed)
+    for r in rows:
+        if r["measured_on"]:
+            notes.append(f"{r['name']}: latency from {r['bench']}, measured on {r['measured_on']}")
+    mark_pareto(rows)
+    decision = decide(rows, min_fps, max_miou_drop, sort)
+    rows.sort(key=lambda r: r["rank"])
+    return {"rows": rows, "decision": decision, "notes": notes}
+
+
+def render_markdown(result: Mapping[str, Any]) -> str:
+    """The comparison as Markdown: decision, reasons, table (◆ = Pareto front), notes."""
+    from .html import compare_table_rows
+
+    decision = result["decision"]
+    out = ["# Artefact comparison", ""]
+    out += [*decision["summary"], ""]
+    if decision["lost"]:
+        out += [f"- **{name}**: {why}" for name, why in decision["lost"].items()]
+        out.append("")
+    header, cells = compare_table_rows(result["rows"])
+    out += [table(header, cells), "", "◆ = on the Pareto front (mIoU vs FPS at batch 1)."]
+    if result.get("notes"):
+        out += ["", "## Notes", "", *[f"- {n}" for n in result["notes"]]]
+    return "\n".join(out) + "\n"

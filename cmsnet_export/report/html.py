@@ -1,0 +1,378 @@
+"""report.html and compare --html: one self-contained page each.
+
+A report is opened from a laptop, a CI artefact store or an air-gapped target, so the page
+references nothing outside itself: CSS is inline, charts are inline SVG and photographs are
+base64 PNG. The headline says the same as report.md (the numbers people quote) and the tables
+repeat report.md's so the page can replace it; the figures add what a table cannot show.
+"""
+
+from __future__ import annotations
+
+import html
+import re
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import plots
+from .markdown import num, pct
+
+CSS = """
+:root { --fg: #1d2330; --muted: #5b6475; --line: #d9dde5; --accent: #1f77b4; --bad: #b3261e;
+        --good: #1b7f3b; }
+* { box-sizing: border-box; }
+body { font: 14px/1.45 system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; color: var(--fg);
+       margin: 0 auto; padding: 24px; max-width: 1180px; background: #fff; }
+h1 { font-size: 22px; margin: 0 0 8px; }
+h2 { font-size: 17px; margin: 28px 0 8px; border-bottom: 1px solid var(--line); padding-bottom: 4px; }
+.headline { font-size: 15px; background: #f3f6fb; border-left: 4px solid var(--accent);
+            padding: 10px 14px; margin: 10px 0; }
+.warning { background: #fff4e5; border-left: 4px solid #e8a33d; padding: 8px 14px; }
+.muted { color: var(--muted); }
+table { border-collapse: collapse; margin: 6px 0 12px; font-variant-numeric: tabular-nums; }
+th, td { border-bottom: 1px solid var(--line); padding: 4px 10px; text-align: right; }
+th { background: #f7f8fa; font-weight: 600; }
+td:first-child, th:first-child, td.text, th.text { text-align: left; }
+tr.best td { background: #eaf6ee; font-weight: 600; }
+tr.pareto td:first-child::after { content: " ◆"; color: var(--accent); }
+.figures { display: flex; flex-wrap: wrap; gap: 18px; align-items: flex-start; }
+figure { margin: 0; }
+figure svg, figure img { max-width: 100%; height: auto; display: block; }
+figcaption { color: var(--muted); font-size: 12px; margin-top: 2px; }
+code { font-size: 12px; background: #f3f4f6; padding: 1px 4px; border-radius: 3px; }
+ul.reasons li { margin: 2px 0; }
+.good { color: var(--good); } .bad { color: var(--bad); }
+"""
+
+
+def esc(value: object) -> str:
+    return html.escape(str(value), quote=True)
+
+
+def table_html(
+    header: Sequence[str], rows: Sequence[Sequence[object]], classes: Sequence[str] = ()
+) -> str:
+    """An HTML table; cells are escaped; ``classes`` gives each row's class attribute."""
+    head = "".join(f"<th>{esc(h)}</th>" for h in header)
+    body = []
+    for i, row in enumerate(rows):
+        cls = f' class="{esc(classes[i])}"' if i < len(classes) and classes[i] else ""
+        body.append(f"<tr{cls}>" + "".join(_cell(c) for c in row) + "</tr>")
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
+
+
+_NUMBER = re.compile(r"^[-+×]?[\d,.]+( ?%| pp)?$|^[–◆]?$")
+
+
+def _cell(value: object) -> str:
+    """A cell: numbers right-aligned (so digits line up), text left-aligned."""
+    text = str(value)
+    cls = "" if _NUMBER.match(text) else ' class="text"'
+    return f"<td{cls}>{esc(text)}</td>"
+
+
+def figure_html(fig: Any, caption: str, salt: str) -> str:
+    """A matplotlib figure inline as SVG with a caption ('' when there was nothing to draw)."""
+    if fig is None:
+        return ""
+    return f"<figure>{plots.to_svg(fig, salt)}<figcaption>{esc(caption)}</figcaption></figure>"
+
+
+def page(title: str, body: str) -> str:
+    return (
+        "<!DOCTYPE html>\n"
+        '<html lang="en"><head><meta charset="utf-8">'
+        '<meta name="viewport" content="width=device-width, initial-scale=1">'
+        f"<title>{esc(title)}</title><style>{CSS}</style></head>"
+        f"<body>{body}</body></html>\n"
+    )
+
+
+# --- one report -----------------------------------------------------------------------------------
+
+
+def headline_html(report: Mapping[str, Any]) -> str:
+    """The sentence report.md opens with, with the two numbers that matter in bold."""
+    acc, lat, model = report["accuracy"], report["latency"], report["model"]
+    art1 = lat.get("artifact", {}).get("1", {})
+    ref1 = lat.get("reference", {}).get("1", {})
+    macs = model.get("macs_artifact_onnx") or model.get("macs") or 0
+    return (
+        f"<strong>mIoU drop {esc(num(acc.get('miou_drop_pp')))} pp</strong> "
+        f"(reference {esc(pct(acc['reference'].get('miou')))} % → artefact "
+        f"{esc(pct(acc['artifact'].get('miou')))} %), pixel agreement "
+        f"{esc(pct(acc.get('pixel_agreement'), 3))} %, "
+        f"<strong>speedup ×{esc(num(report.get('speedup')))}</strong> at batch 1 "
+        f"({esc(num(art1.get('fps'), '.1f'))} FPS vs {esc(num(ref1.get('fps'), '.1f'))} FPS "
+        f"reference), {macs / 1e9:.2f} GMACs, {model.get('params_keras', 0):,} params (Keras count), "
+        f"{report.get('artifact_bytes', 0) / 2**20:.1f} MiB."
+    )
+
+
+def _latency_table(lat: Mapping[str, Any]) -> str:
+    rows = []
+    for who in ("reference", "artifact"):
+        for batch, s in (lat.get(who) or {}).items():
+            rows.append(
+                [
+                    "artefact" if who == "artifact" else who,
+                    s.get("runtime", ""),
+                    batch,
+                    s.get("iterations", ""),
+                    num(s.get("mean_ms")),
+                    num(s.get("std_pct"), ".1f"),
+                    num(s.get("p50_ms")),
+                    num(s.get("p99_ms")),
+                    num(s.get("fps"), ".1f"),
+                ]
+            )
+    return table_html(
+        ["model", "runtime", "batch", "runs", "mean ms", "std %", "p50 ms", "p99 ms", "FPS"], rows
+    )
+
+
+def _accuracy_tables(acc: Mapping[str, Any]) -> str:
+    cond = []
+    for tag, ref_s in (acc["reference"].get("per_condition") or {}).items():
+        art_s = (acc["artifact"].get("per_condition") or {}).get(tag, {})
+        cond.append(
+            [
+                tag,
+                ref_s.get("frames", ""),
+                pct(ref_s.get("miou")),
+                pct(art_s.get("miou")),
+                num((acc.get("per_condition_drop_pp") or {}).get(tag)),
+            ]
+        )
+    classes = [
+        [
+            name,
+            pct(r.get("iou")),
+            pct(((acc["artifact"].get("per_class") or {}).get(name) or {}).get("iou")),
+            pct(r.get("acc")),
+            f"{r.get('pixels', 0):,}",
+        ]
+        for name, r in (acc["reference"].get("per_class") or {}).items()
+    ]
+    return (
+        "<h2>Accuracy per condition (mIoU %)</h2>"
+        + table_html(["condition", "frames", "reference", "artefact", "drop pp"], cond)
+        + "<h2>Accuracy per class (IoU %)</h2>"
+        + table_html(["class", "reference IoU", "artefact IoU", "reference acc", "pixels"], classes)
+    )
+
+
+def _examples_html(
+    examples: tuple[np.ndarray, np.ndarray, Mapping[str, Any]] | None, limit: int
+) -> str:
+    if examples is None:
+        return ""
+    images, labels, results = examples
+    ref = getattr(results.get("reference"), "predictions", None) or []
+    art = getattr(results.get("artifact"), "predictions", None) or []
+    fig = plots.example_strip(images, labels, ref, art, limit=limit)
+    if fig is None:
+        return ""
+    return (
+        "<h2>Examples</h2><figure>"
+        f'<img alt="example frames: image, ground truth, reference, artefact, disagreement" '
+        f'src="{plots.to_png_data_uri(fig)}">'
+        "<figcaption>Disagreement: pixels where the artefact's label differs from the "
+        "reference's, in red (percentage of the frame).</figcaption></figure>"
+    )
+
+
+def render_html(
+    report: Mapping[str, Any],
+    examples: tuple[np.ndarray, np.ndarray, Mapping[str, Any]] | None = None,
+) -> str:
+    """The whole report page as a string."""
+    acc, lat, model = report["accuracy"], report["latency"], report["model"]
+    title = (
+        f"{report['name']} — {model['arrangement']} → {report['artifact']} ({report['precision']})"
+    )
+    data = report.get("data") or {}
+    parts = [
+        f"<h1>{esc(title)}</h1>",
+        f'<p class="headline">{headline_html(report)}</p>',
+        f'<p class="muted">Data: {esc(data.get("source", ""))}; '
+        f"{len(data.get('eval_frames') or [])} eval frames ({esc(data.get('eval_split', ''))} split).</p>",
+    ]
+    if data.get("builtin_sample"):
+        parts.append(
+            '<p class="warning"><strong>Built-in generated sample data was used, not a real '
+            "Kamino root.</strong> Accuracy here says nothing about real off-road performance.</p>"
+        )
+    parts.append(
+        '<div class="figures">'
+        + figure_html(
+            plots.latency_boxplot(report),
+            "Latency per batch, reference and artefact timed interleaved on the same inputs.",
+            "latency",
+        )
+        + figure_html(plots.condition_bars(report), "mIoU per condition tag.", "conditions")
+        + "</div>"
+    )
+    parts += ["<h2>Latency</h2>", _latency_table(lat)]
+    parts.append(_accuracy_tables(acc))
+    examples_limit = int(((report.get("recipe") or {}).get("report") or {}).get("examples") or 4)
+    parts.append(_examples_html(examples, examples_limit))
+    parts.append("<h2>Where the compute goes</h2>")
+    parts.append(
+        figure_html(
+            plots.layer_macs(report),
+            "MACs per layer of the reference model (conv layers; the largest first).",
+            "layers",
+        )
+    )
+    parts.append("<h2>Steps</h2>")
+    parts.append(
+        table_html(
+            ["step", "seconds", "what changed"],
+            [
+                [s["name"], num(s.get("seconds")), s.get("changed", "")]
+                for s in report.get("steps", [])
+            ],
+        )
+    )
+    if report.get("notes"):
+        parts.append(
+            "<h2>Notes</h2><ul>" + "".join(f"<li>{esc(n)}</li>" for n in report["notes"]) + "</ul>"
+        )
+    io = [
+        f"{v['name']} {v['dtype']} {v['shape']}"
+        for v in (model.get("inputs") or []) + (model.get("outputs") or [])
+    ]
+    env = report.get("environment") or {}
+    mem = report.get("memory") or {}
+    items = [
+        f"file <code>{esc(report['artifact'])}</code>, sha256 <code>{esc(report.get('artifact_sha256', ''))}</code>",
+        f"inputs/outputs: {esc(', '.join(io))}",
+        f"MACs: {model.get('macs_artifact_torch', 0):,} (PyTorch) / {model.get('macs_artifact_onnx', 0):,} (ONNX graph)",
+        f"memory: runtime session {esc(mem.get('runtime_mb', '–'))} MiB, peak RSS {esc(mem.get('peak_rss_mb', '–'))} MiB",
+        f"environment: {esc(env.get('cpu', ''))}, {esc(env.get('threads', ''))} threads, "
+        f"{esc(env.get('machine', ''))}, {esc(env.get('date', ''))}",
+    ]
+    parts.append("<h2>Artefact</h2><ul>" + "".join(f"<li>{i}</li>" for i in items) + "</ul>")
+    return page(title, "".join(parts))
+
+
+def write_html(
+    report: dict[str, Any],
+    path: Path,
+    examples: tuple[np.ndarray, np.ndarray, dict[str, Any]] | None = None,
+) -> None:
+    """Write report.html; ``examples`` = (images, labels, {"reference"/"artifact": Evaluation})."""
+    Path(path).write_text(render_html(report, examples), encoding="utf-8")
+
+
+# --- compare --------------------------------------------------------------------------------------
+
+
+def compare_table_rows(rows: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[list[str]]]:
+    """The comparison table's header and formatted cells (shared by HTML and Markdown)."""
+    header = [
+        "artefact",
+        "arrangement",
+        "steps",
+        "precision",
+        "params",
+        "GMACs",
+        "MiB",
+        "mIoU %",
+        "drop pp",
+        "worst condition",
+        "FPS b1",
+        "FPS b4",
+        "std %",
+        "speedup",
+        "Pareto",
+        "measured on",
+    ]
+    cells = []
+    for r in rows:
+        worst = (
+            f"{r['worst_condition']} ({num(r['worst_drop_pp'])} pp)"
+            if r.get("worst_condition")
+            else "–"
+        )
+        cells.append(
+            [
+                str(r["name"]),
+                str(r.get("arrangement") or "–"),
+                str(r.get("steps") or "–"),
+                str(r.get("precision") or "–"),
+                f"{r['params']:,}" if r.get("params") is not None else "–",
+                num(r["macs"] / 1e9 if r.get("macs") is not None else None, ".3f"),
+                num(r["bytes"] / 2**20 if r.get("bytes") is not None else None, ".1f"),
+                pct(r.get("miou")),
+                num(r.get("miou_drop_pp")),
+                worst,
+                num(r.get("fps_1"), ".1f"),
+                num(r.get("fps_4"), ".1f"),
+                num(r.get("std_pct"), ".1f"),
+                "×" + num(r.get("speedup")) if r.get("speedup") is not None else "–",
+                "◆" if r.get("pareto") else "",
+                str(r.get("measured_on") or (r.get("machine") or {}).get("cpu") or "–"),
+            ]
+        )
+    return header, cells
+
+
+def render_compare_html(
+    rows: Sequence[Mapping[str, Any]],
+    decision: Mapping[str, Any] | None = None,
+    title: str = "cmsnet-export: artefact comparison",
+    notes: Sequence[str] = (),
+) -> str:
+    """The comparison page: decision first, then the Pareto plot and the table of every artefact.
+
+    ``rows`` and ``decision`` are what :func:`cmsnet_export.report.compare.compare` returns.
+    """
+    parts = [f"<h1>{esc(title)}</h1>"]
+    if decision:
+        for line in decision.get("summary") or []:
+            parts.append(f'<p class="headline">{esc(line)}</p>')
+        if decision.get("lost"):
+            parts.append(
+                '<ul class="reasons">'
+                + "".join(
+                    f"<li><strong>{esc(name)}</strong>: {esc(why)}</li>"
+                    for name, why in decision["lost"].items()
+                )
+                + "</ul>"
+            )
+    parts.append(
+        figure_html(
+            plots.pareto_scatter(
+                [
+                    {
+                        "name": r["name"],
+                        "fps": r.get("fps_1"),
+                        "miou": r.get("miou"),
+                        "pareto": r.get("pareto"),
+                    }
+                    for r in rows
+                ]
+            ),
+            "Artefact mIoU against FPS at batch 1; ◆ = Pareto front (no other artefact is both "
+            "more accurate and faster).",
+            "pareto",
+        )
+    )
+    header, cells = compare_table_rows(rows)
+    best = (decision or {}).get("best")
+    classes = [
+        " ".join(
+            c
+            for c in ("best" if r["name"] == best else "", "pareto" if r.get("pareto") else "")
+            if c
+        )
+        for r in rows
+    ]
+    parts.append(table_html(header, cells, classes))
+    if notes:
+        parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{esc(n)}</li>" for n in notes) + "</ul>")
+    return page(title, "".join(parts))

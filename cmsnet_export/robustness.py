@@ -1,0 +1,240 @@
+"""Reference vs artefact under the thesis's synthetic impairments: fog and Gaussian noise.
+
+Compression can cost more accuracy on hard frames than on clean ones (quantisation ranges
+calibrated on clear days clip a foggy frame's compressed contrast), which a clean-frame mIoU
+drop does not show. So the same eval frames are impaired at increasing severity and both the
+PyTorch reference and the ONNX artefact are scored on each level; the curves should fall
+together, and a gap that widens with severity is the warning sign.
+
+Severity, one ``level`` in 0–1 per step, mapped per impairment:
+
+* **fog** — ``level`` is the fog *density*, applied to every frame. The thesis fogged a growing
+  fraction of frames at one density; with the handful of frames a check uses, a fraction moves
+  in coarse steps (2 frames: 0, 50 or 100 %), whereas density degrades every frame smoothly.
+  Fog follows the atmospheric scattering model ``I = J·t + A·(1 − t)`` with airlight ``A`` a
+  grey-white and transmission ``t = exp(−3·level·d)``, where the depth proxy ``d`` falls
+  linearly from 1 at the top row (horizon, far) to 0.15 at the bottom (ground in front of the
+  vehicle): at level 1 the top of the frame keeps 5 % of its contrast, the bottom 64 %.
+* **noise** — additive Gaussian noise of standard deviation ``25 % × level`` of the 0–255 range,
+  clipped back to bytes, seeded per level so runs repeat exactly.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .data.kamino import load_frames
+from .data.sample import resolve_data
+from .errors import CmsnetError
+
+#: Fog airlight (RGB): a slightly blue grey-white, as real fog looks on camera.
+AIRLIGHT = np.array([225.0, 228.0, 232.0], dtype=np.float32)
+FOG_BETA = 3.0
+FOG_NEAR_DEPTH = 0.15
+NOISE_MAX_STD = 0.25  # of the 0–255 range, at level 1
+DEFAULT_LEVELS: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
+
+
+def fog(images: np.ndarray, level: float, rng: np.random.Generator | None = None) -> np.ndarray:
+    """N×H×W×3 uint8 frames under fog of density ``level`` (0 = clear, 1 = dense)."""
+    if level <= 0:
+        return images.copy()
+    h = images.shape[1]
+    depth = FOG_NEAR_DEPTH + (1.0 - FOG_NEAR_DEPTH) * (1.0 - np.linspace(0.0, 1.0, h))
+    t = np.exp(-FOG_BETA * level * depth).astype(np.float32)[None, :, None, None]
+    out = images.astype(np.float32) * t + AIRLIGHT * (1.0 - t)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def noise(images: np.ndarray, level: float, rng: np.random.Generator | None = None) -> np.ndarray:
+    """N×H×W×3 uint8 frames plus Gaussian noise of std ``25 % × level`` of the range."""
+    if level <= 0:
+        return images.copy()
+    rng = rng or np.random.default_rng(0)
+    std = NOISE_MAX_STD * level * 255.0
+    out = images.astype(np.float32) + rng.normal(0.0, std, images.shape).astype(np.float32)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+IMPAIRMENTS: dict[str, tuple[Callable[..., np.ndarray], float, str]] = {
+    # name → (function, severity % at level 1, axis label)
+    "fog": (fog, 100.0, "fog density (%)"),
+    "noise": (noise, 100.0 * NOISE_MAX_STD, "noise std (% of the 0–255 range)"),
+}
+
+
+def robustness(
+    artifact_onnx: str | Path,
+    reference_checkpoint: str | Path,
+    data_root: Path | None,
+    frames: int = 8,
+    levels: Sequence[float] = DEFAULT_LEVELS,
+    impairments: Sequence[str] = ("fog", "noise"),
+    out_dir: Path | None = None,
+    split: str = "test",
+    seed: int = 0,
+    threads: int = 2,
+    log: Callable[[str], None] = lambda _: None,
+) -> dict[str, Any]:
+    """mIoU of the reference (PyTorch checkpoint) and the artefact at each impairment level.
+
+    Writes ``robustness.json``, ``robustness.html`` (self-contained) and ``robustness.png`` to
+    ``out_dir`` when given. Level 0 is the clean frames, evaluated once and shared by the curves.
+    """
+    from .bench import sha256
+    from .checkpoint import load_checkpoint
+    from .evaluate import evaluate
+    from .runtimes import OrtPredictor, Predictor, TorchPredictor
+
+    artifact_onnx, reference_checkpoint = Path(artifact_onnx), Path(reference_checkpoint)
+    if not artifact_onnx.is_file():
+        raise CmsnetError("ONNX file not found", artifact_onnx)
+    unknown = [i for i in impairments if i not in IMPAIRMENTS]
+    if unknown:
+        raise CmsnetError(f"unknown impairments {unknown}; known: {', '.join(IMPAIRMENTS)}")
+    levels = sorted({float(v) for v in levels})
+    if not levels or levels[0] < 0 or levels[-1] > 1:
+        raise CmsnetError(f"levels must lie in 0–1, got {list(levels)}")
+    checkpoint = load_checkpoint(reference_checkpoint)
+    size = (int(checkpoint.config.input_size[0]), int(checkpoint.config.input_size[1]))
+    reference = TorchPredictor(checkpoint.model, threads=threads)
+    artifact = OrtPredictor(artifact_onnx, threads=threads)
+    shape = artifact.session.get_inputs()[0].shape
+    dims = shape[1:3] if artifact.uint8_input else shape[2:4]
+    if all(isinstance(d, int) for d in dims) and tuple(dims) != size:
+        raise CmsnetError(
+            f"the artefact takes {dims[0]}×{dims[1]} frames but the checkpoint "
+            f"{reference_checkpoint} was built for {size[0]}×{size[1]}; is it the right reference?",
+            artifact_onnx,
+        )
+    data = resolve_data(data_root)
+    kept, images, labels = load_frames(data.split(split)[:frames], size, warn=log)
+    predictors: dict[str, Predictor] = {"reference": reference, "artifact": artifact}
+
+    def score(impaired: np.ndarray, what: str) -> dict[str, Any]:
+        res = evaluate(predictors, kept, impaired, labels, checkpoint.class_names, description=what)
+        ref, art = res["reference"].overall.miou, res["artifact"].overall.miou
+        return {
+            "reference_miou": ref,
+            "artifact_miou": art,
+            "drop_pp": None if ref is None or art is None else 100.0 * (ref - art),
+            "agreement": res["artifact"].agreement,
+        }
+
+    clean = score(images, "clean frames") if levels[0] == 0 else None
+    curves: dict[str, list[dict[str, Any]]] = {}
+    for name in impairments:
+        impair, max_pct, label = IMPAIRMENTS[name]
+        rows = []
+        for i, level in enumerate(levels):
+            if level == 0 and clean is not None:
+                result = clean
+            else:
+                rng = np.random.default_rng([seed, i])
+                result = score(impair(images, level, rng), f"{name} {100 * level:.0f} %")
+            rows.append(
+                {
+                    "level": level,
+                    "severity_pct": max_pct * level,
+                    "severity_label": label,
+                    **result,
+                }
+            )
+            log(
+                f"{name} at {max_pct * level:.1f} %: reference mIoU "
+                f"{_pct(result['reference_miou'])} %, artefact {_pct(result['artifact_miou'])} %"
+            )
+        curves[name] = rows
+    report: dict[str, Any] = {
+        "artifact": str(artifact_onnx),
+        "artifact_sha256": sha256(artifact_onnx),
+        "reference": str(reference_checkpoint),
+        "data": data.source,
+        "split": split,
+        "frames": [f.rel for f in kept],
+        "input_size": list(size),
+        "seed": seed,
+        "method": {
+            "fog": (
+                f"every frame fogged with density = level: I = J·t + A·(1−t), A = "
+                f"{AIRLIGHT.astype(int).tolist()}, t = exp(−{FOG_BETA:g}·level·d), depth proxy d "
+                f"from 1 (top row) to {FOG_NEAR_DEPTH:g} (bottom row)"
+            ),
+            "noise": f"additive Gaussian noise, std = {100 * NOISE_MAX_STD:.0f} % × level of 0–255, clipped",
+        },
+        "curves": curves,
+    }
+    if out_dir is not None:
+        write_outputs(report, Path(out_dir))
+    return report
+
+
+def _pct(x: float | None) -> str:
+    return "–" if x is None else f"{100 * x:.2f}"
+
+
+def render_html(report: dict[str, Any]) -> str:
+    """robustness.html: the curves as inline SVG, the method, and a table per impairment."""
+    from .report.html import esc, figure_html, page, table_html
+    from .report.plots import robustness_curves
+
+    title = f"Robustness — {Path(report['artifact']).name} vs {Path(report['reference']).name}"
+    parts = [
+        f"<h1>{esc(title)}</h1>",
+        f'<p class="muted">{len(report["frames"])} frames of {esc(report["data"])} '
+        f"({esc(report['split'])} split) at {report['input_size'][0]}×{report['input_size'][1]}.</p>",
+        figure_html(
+            robustness_curves(report["curves"]),
+            "mIoU of the PyTorch reference and the artefact against impairment severity.",
+            "robustness",
+        ),
+    ]
+    for name, rows in report["curves"].items():
+        parts.append(
+            f"<h2>{esc(name)}</h2><p class='muted'>{esc(report['method'].get(name, ''))}</p>"
+        )
+        parts.append(
+            table_html(
+                [
+                    rows[0]["severity_label"] if rows else "severity",
+                    "reference mIoU %",
+                    "artefact mIoU %",
+                    "drop pp",
+                    "pixel agreement %",
+                ],
+                [
+                    [
+                        f"{r['severity_pct']:.1f}",
+                        _pct(r["reference_miou"]),
+                        _pct(r["artifact_miou"]),
+                        "–" if r["drop_pp"] is None else f"{r['drop_pp']:.2f}",
+                        _pct(r["agreement"]),
+                    ]
+                    for r in rows
+                ],
+            )
+        )
+    return page(title, "".join(parts))
+
+
+def write_outputs(report: dict[str, Any], out_dir: Path) -> dict[str, Path]:
+    """robustness.json, robustness.html and robustness.png in ``out_dir``."""
+    from .report.plots import png_bytes, robustness_curves
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {
+        "json": out_dir / "robustness.json",
+        "html": out_dir / "robustness.html",
+        "png": out_dir / "robustness.png",
+    }
+    paths["json"].write_text(json.dumps(report, indent=2), encoding="utf-8")
+    paths["html"].write_text(render_html(report), encoding="utf-8")
+    fig = robustness_curves(report["curves"])
+    if fig is not None:
+        paths["png"].write_bytes(png_bytes(fig))
+    return paths

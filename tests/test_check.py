@@ -1,0 +1,222 @@
+"""check (runtimes agree), bench (standalone timing JSON) and robustness (fog/noise curves).
+
+One tiny FP32 artefact is exported once for the module (65×97, static batch 1); everything else
+uses it with a few frames and ≤ 5 timing iterations.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+from conftest import write_recipe
+from onnx import TensorProto, helper
+
+from cmsnet_export.bench import _local_stats, bench, random_input
+from cmsnet_export.check import REFERENCE, agreement_report, check
+from cmsnet_export.cli import main
+from cmsnet_export.errors import CmsnetError
+from cmsnet_export.latency import stats
+from cmsnet_export.robustness import fog, noise, robustness
+
+HAS_OPENVINO = importlib.util.find_spec("openvino") is not None
+STEPS = "  - remove: {softmax: argmax, dropout: true}\n  - fuse_bn: {}\n  - export: {opset: 17}\n"
+
+
+@pytest.fixture(scope="module")
+def artefact(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path_factory: pytest.TempPathFactory
+) -> Path:
+    tmp = tmp_path_factory.mktemp("check")
+    main(
+        [str(write_recipe(tmp / "art.yaml", tiny_checkpoint, tiny_data, STEPS)), "--out", str(tmp)]
+    )
+    return tmp / "art" / "model.onnx"
+
+
+def dynamic_uint8_graph(path: Path) -> Path:
+    """A two-node graph with a dynamic batch and uint8 NHWC input (no model needed)."""
+    node = helper.make_node("Cast", ["image"], ["as_float"], to=TensorProto.FLOAT)
+    mean = helper.make_node("ReduceMean", ["as_float"], ["out"], keepdims=0)
+    graph = helper.make_graph(
+        [node, mean],
+        "g",
+        [helper.make_tensor_value_info("image", TensorProto.UINT8, ["batch", 16, 24, 3])],
+        [helper.make_tensor_value_info("out", TensorProto.FLOAT, [])],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    onnx.save(model, str(path))
+    return path
+
+
+def test_check_runtimes_agree(artefact: Path, tiny_data: Path) -> None:
+    result = check(artefact, tiny_data, frames=2, iterations=2, threads=1)
+    runtimes = result["runtimes"]
+    assert result["passed"] and not result["failures"]
+    assert runtimes[REFERENCE]["agreement"] == 1.0
+    assert runtimes[REFERENCE]["latency"]["iterations"] == 2
+    assert runtimes[REFERENCE]["runtime"].startswith("onnxruntime ")
+    assert len(result["frames"]) == 2 and result["input_size"] == [65, 97]
+    if HAS_OPENVINO:
+        ov = runtimes["openvino-cpu"]
+        assert ov["agreement"] >= 0.995, ov
+        assert ov["runtime"].startswith("openvino ") and ov["latency"]["mean_ms"] > 0
+    else:
+        assert "openvino-cpu" in result["unavailable"]
+
+
+def test_check_cli_fails_below_threshold(
+    artefact: Path, tiny_data: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["check", str(artefact), "--data", str(tiny_data), "--frames", "1", "--iterations", "1"]
+    main([*args, "--runtime", REFERENCE])
+    assert "runtime(s) agree" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main([*args, "--threshold", "1.01", "--runtime", REFERENCE])
+    assert exc.value.code == 1
+    err = capsys.readouterr().err
+    assert "check failed: onnxruntime-cpu agrees with onnxruntime-cpu on 100.000 % of pixels" in err
+    assert "below the threshold 101.000 %" in err
+    with pytest.raises(SystemExit) as exc:
+        main([*args, "--runtime", "onnxruntime-tpu"])
+    assert exc.value.code == 2
+    assert "unknown runtimes ['onnxruntime-tpu']" in capsys.readouterr().err
+
+
+def test_disagreeing_runtime_is_named() -> None:
+    rng = np.random.default_rng(0)
+    labels = rng.integers(0, 10, (3, 8, 8)).astype(np.uint8)
+    ref = [lb.astype(np.int64) for lb in labels]
+    broken = [r.copy() for r in ref]
+    broken[1][:2] = (broken[1][:2] + 1) % 10  # a quarter of one frame differs
+    raws = {
+        REFERENCE: [r.astype(np.float32) for r in ref],
+        "openvino-cpu": [b.astype(np.float32) for b in broken],
+    }
+    out, failures = agreement_report(
+        {REFERENCE: ref, "openvino-cpu": broken}, raws, labels, threshold=0.995
+    )
+    assert out["openvino-cpu"]["agreement"] == pytest.approx(1 - 16 / 192)
+    assert out["openvino-cpu"]["min_frame_agreement"] == pytest.approx(0.75)
+    assert out["openvino-cpu"]["max_abs_diff"] >= 1
+    assert out[REFERENCE]["miou"] == 1.0 and out["openvino-cpu"]["miou"] < 1.0
+    assert failures == [
+        "openvino-cpu agrees with onnxruntime-cpu on 91.667 % of pixels, below the threshold "
+        "99.500 % (worst frame 75.000 %)"
+    ]
+
+
+def test_bench_json_fields(
+    artefact: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "b.json"
+    main(["bench", str(artefact), "--iterations", "3", "--warmup", "1", "--threads", "1",
+          "--out", str(out)])  # fmt: skip
+    result = json.loads(out.read_text())
+    assert result["kind"] == "cmsnet-bench"
+    report = json.loads((artefact.parent / "report.json").read_text())
+    assert result["artifact_sha256"] == report["artifact_sha256"]
+    assert set(result["device"]) >= {"cpu", "machine", "hostname", "providers"}
+    assert result["device"]["providers"] == ["CPUExecutionProvider"]
+    assert result["latency"]["1"]["iterations"] == 3 and result["latency"]["1"]["fps"] > 0
+    assert result["input"] == {"name": "image", "dtype": "float32", "shape": [1, 3, 65, 97]}
+    assert "4" not in result["latency"] and "static batch of 1" in result["skipped"]["4"]
+    assert "batch 4: not timed: the graph has a static batch of 1" in capsys.readouterr().err
+    assert result["date"] and result["threads"] == 1
+    # a dynamic-batch uint8 NHWC graph is timed at every batch, on camera-like bytes
+    dyn = bench(dynamic_uint8_graph(tmp_path / "dyn.onnx"), iterations=2, warmup=0, threads=1)
+    assert set(dyn["latency"]) == {"1", "4"} and not dyn["skipped"]
+    assert dyn["latency"]["4"]["batch"] == 4 and dyn["input"]["shape"] == ["batch", 16, 24, 3]
+    x = random_input(["batch", 16, 24, 3], np.dtype(np.uint8), 4)
+    assert x.shape == (4, 16, 24, 3) and x.dtype == np.uint8 and x.max() > 200
+    with pytest.raises(CmsnetError, match="not available here"):
+        bench(artefact, providers=["CUDAExecutionProvider"], iterations=1)
+
+
+def test_bench_runs_without_the_package(artefact: Path, tmp_path: Path) -> None:
+    """bench.py copied alone to a target runs with numpy + onnxruntime (no torch, no rich)."""
+    copy = tmp_path / "bench.py"
+    copy.write_text((Path(__file__).parents[1] / "cmsnet_export" / "bench.py").read_text())
+    probe = (
+        "import sys, runpy; sys.modules['torch'] = None; sys.modules['rich'] = None; "
+        f"sys.argv = ['bench.py', {str(artefact)!r}, '--iterations', '2', '--warmup', '0', "
+        f"'--batches', '1', '--threads', '1', '--out', {str(tmp_path / 'x.json')!r}]; "
+        f"runpy.run_path({str(copy)!r}, run_name='__main__')"
+    )
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert json.loads((tmp_path / "x.json").read_text())["latency"]["1"]["iterations"] == 2
+    samples = [3.0, 4.5, 4.0, 10.0]
+    assert _local_stats(samples, 2, "r", 1) == stats(samples, 2, "r", 1)
+
+
+@pytest.mark.skipif(not HAS_OPENVINO, reason="openvino is not installed (the [openvino] extra)")
+def test_bench_openvino(artefact: Path) -> None:
+    result = bench(artefact, runtime="openvino", iterations=2, warmup=1, threads=1)
+    assert result["runtime"].startswith("openvino ") and result["device"]["providers"] == ["CPU"]
+    assert result["latency"]["1"]["iterations"] == 2 and "4" in result["skipped"]
+
+
+def test_impairments() -> None:
+    images = np.full((1, 20, 10, 3), 40, dtype=np.uint8)
+    assert np.array_equal(fog(images, 0.0), images)
+    foggy = fog(images, 1.0)
+    assert foggy[0, 0].mean() > 200 > foggy[0, -1].mean() > 40  # far (top) is fogged most
+    noisy = noise(images, 1.0, np.random.default_rng(0))
+    assert 40 < float(noisy.astype(float).std()) < 70  # 25 % of 255 ≈ 64 before clipping
+
+
+def test_robustness_curves(
+    artefact: Path, tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "rob"
+    main(["robustness", str(artefact), "--reference", str(tiny_checkpoint), "--data",
+          str(tiny_data), "--frames", "2", "--levels", "0,1", "--out", str(out)])  # fmt: skip
+    result = json.loads((out / "robustness.json").read_text())
+    assert set(result["curves"]) == {"fog", "noise"} and len(result["frames"]) == 2
+    for name, rows in result["curves"].items():
+        assert [r["level"] for r in rows] == [0.0, 1.0], name
+        clean = rows[0]
+        assert clean["drop_pp"] == pytest.approx(0.0, abs=0.05)  # an exact FP32 export
+        assert clean["agreement"] == pytest.approx(1.0, abs=1e-3)
+    assert result["curves"]["noise"][1]["severity_pct"] == 25.0
+    assert result["curves"]["fog"][1]["severity_pct"] == 100.0
+    fog_clean, noise_clean = result["curves"]["fog"][0], result["curves"]["noise"][0]
+    assert fog_clean["artifact_miou"] == noise_clean["artifact_miou"]  # level 0 scored once
+    assert (out / "robustness.png").read_bytes()[:4] == b"\x89PNG"
+    html = (out / "robustness.html").read_text()
+    assert "<svg" in html and 'src="http' not in html
+    with pytest.raises(CmsnetError, match="levels must lie in 0–1"):
+        robustness(artefact, tiny_checkpoint, tiny_data, levels=[0, 2])
+
+
+def test_runtime_that_cannot_load_the_artefact_fails_the_check(
+    artefact: Path, tiny_data: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import cmsnet_export.check as chk
+
+    real = chk.make_predictor
+
+    def make(name: str, path: Path, threads: int) -> object:
+        if name == "openvino-cpu":
+            raise CmsnetError("OpenVINO cannot compile the model: unsupported op", path)
+        return real(name, path, threads)
+
+    present = dict.fromkeys(chk.RUNTIMES, "not here") | {REFERENCE: None, "openvino-cpu": None}
+    monkeypatch.setattr(chk, "available_runtimes", lambda: present)
+    monkeypatch.setattr(chk, "make_predictor", make)
+    result = chk.check(artefact, tiny_data, frames=1, iterations=1, threads=1)
+    assert not result["passed"]
+    assert result["runtimes"]["openvino-cpu"] == {
+        "error": "OpenVINO cannot compile the model: unsupported op",
+        "passed": False,
+    }
+    assert result["failures"] == [
+        "openvino-cpu cannot run the artefact: OpenVINO cannot compile the model: unsupported op"
+    ]

@@ -1,0 +1,412 @@
+"""Calibration selection, int8 quantization presets, accuracy fallback, CLE, TensorRT cache, FP16.
+
+Everything runs on a CM3 at 65×97 with random weights whose BatchNorm statistics were measured
+on random inputs (so activations have sensible ranges), with 3–4 frames: the point is the
+mechanics, not the accuracy of an untrained network. Labels of the eval frames are the float
+ONNX graph's own predictions, so the float mIoU is 100 % and any int8 disagreement is a drop.
+"""
+
+from __future__ import annotations
+
+import shutil
+import warnings
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+from onnx import numpy_helper
+from onnxruntime.quantization.shape_inference import quant_pre_process
+from pydantic import ValidationError
+
+from cmsnet_export.data.kamino import Frame, KaminoSet, normalise_batch
+from cmsnet_export.errors import RecipeError
+from cmsnet_export.models import build
+from cmsnet_export.steps import fp16, quantize
+from cmsnet_export.steps.base import StepContext
+from cmsnet_export.steps.bias_correction import _conv_delta
+from cmsnet_export.steps.calibration import CalibrationConfig, select_calibration_frames
+from cmsnet_export.steps.equalize import equalize
+
+SIZE = (65, 97)
+CONDITIONS = ("day", "evening", "night", "rain")
+
+
+def _frame(
+    i: int, split: str, condition: str = "day", dusty: bool = False, terrain: str = "unpaved"
+):
+    rel = f"{terrain}/{condition}/seq{i:03d}_{i:06d}.json"
+    return Frame(
+        path=Path("/kamino") / rel,
+        rel=rel,
+        condition=condition,
+        terrain=terrain,
+        dusty=dusty,
+        split=split,
+        sequence=f"seq{i:03d}",
+    )
+
+
+def _export(model: torch.nn.Module, output: str, path: Path) -> Path:
+    model.output = output
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            model,
+            torch.zeros(1, 3, *SIZE),
+            str(path),
+            opset_version=17,
+            input_names=["image"],
+            output_names=["labels"],
+            dynamo=False,
+        )
+    return path
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """FP32 ONNX exports (argmax and logits outputs) of a CM3 with BN-sensible random weights."""
+    torch.manual_seed(0)
+    model = build("CM3", input_size=SIZE)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.momentum = None  # running stats = plain average of the batches below
+            with torch.no_grad():
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.2, 0.2)
+    model.train()
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for _ in range(2):
+            model(torch.rand(2, 3, *SIZE, generator=g) * 2 - 1)
+        model.eval()
+        # centre the logits per class so the labels vary over the frame (not one class)
+        model.classifier.bias -= model.logits(torch.rand(2, 3, *SIZE, generator=g) * 2 - 1).mean(
+            dim=(0, 2, 3)
+        )
+    root = tmp_path_factory.mktemp("models")
+    return {
+        "argmax": _export(model, "argmax", root / "argmax.onnx"),
+        "logits": _export(model, "logits", root / "logits.onnx"),
+    }
+
+
+@pytest.fixture(scope="module")
+def dataset(models: dict[str, Path]) -> dict:
+    """8 train frames (all conditions, some dusty), 3 test frames; labels = float predictions."""
+    frames = [_frame(i, "train", CONDITIONS[i % 4], dusty=i % 3 == 0) for i in range(8)] + [
+        _frame(100 + i, "test", CONDITIONS[i % 4]) for i in range(3)
+    ]
+    rng = np.random.default_rng(0)
+    images = {f.rel: rng.integers(0, 256, (*SIZE, 3), dtype=np.uint8) for f in frames}
+    session = ort.InferenceSession(str(models["argmax"]), providers=["CPUExecutionProvider"])
+    labels = {
+        rel: session.run(None, {"image": normalise_batch(im[None])})[0][0].astype(np.uint8)
+        for rel, im in images.items()
+    }
+    return {"frames": frames, "images": images, "labels": labels}
+
+
+def _ctx(tmp_path: Path, dataset: dict, onnx_path: Path | None) -> StepContext:
+    def load(frames):
+        frames = list(frames)
+        return (
+            frames,
+            np.stack([dataset["images"][f.rel] for f in frames]),
+            np.stack([dataset["labels"][f.rel] for f in frames]),
+        )
+
+    model_path = None
+    if onnx_path is not None:
+        model_path = tmp_path / "model.onnx"
+        shutil.copy(onnx_path, model_path)
+    frames = dataset["frames"]
+    return StepContext(
+        model=None,  # type: ignore[arg-type]  # ONNX-level steps do not touch the torch model
+        reference=None,  # type: ignore[arg-type]
+        class_names=[f"class{i}" for i in range(10)],
+        input_size=SIZE,
+        workdir=tmp_path,
+        data=KaminoSet(root=Path("/kamino"), frames=frames),
+        eval_frames=[f for f in frames if f.split == "test"],
+        load=load,
+        log=lambda _msg: None,
+        onnx_path=model_path,
+        float_onnx_path=model_path,
+    )
+
+
+def _quantize(tmp_path: Path, dataset: dict, onnx_path: Path, **config) -> tuple:
+    ctx = _ctx(tmp_path, dataset, onnx_path)
+    cfg = quantize.QuantizeConfig.model_validate({"calibration": {"frames": 4}, **config})
+    return ctx, quantize.apply(cfg, ctx)
+
+
+# ------------------------------------------------------------------ calibration selection
+
+
+def test_calibration_selection_is_stratified_seeded_and_disjoint() -> None:
+    # 24 day frames, 2 each of evening/night/rain, 4 dusty; half paved (no "unpaved" tag)
+    train = [
+        _frame(i, "train", "day", dusty=i < 4, terrain="paved" if i % 2 else "unpaved")
+        for i in range(24)
+    ]
+    train += [_frame(50 + i, "train", c) for i, c in enumerate(["evening", "night", "rain"] * 2)]
+    evals = [_frame(200 + i, "test", c) for i, c in enumerate(CONDITIONS)]
+    config = CalibrationConfig(frames=12, seed=3)
+    chosen = select_calibration_frames(train + evals, evals, config)
+
+    assert len(chosen) == 12
+    assert len({f.rel for f in chosen}) == 12  # no duplicates
+    assert all(f.split == "train" for f in chosen)
+    assert not {f.rel for f in chosen} & {f.rel for f in evals}
+    counts = {t: sum(t in f.tags for f in chosen) for t in ("evening", "night", "rain", "dusty")}
+    # 12 frames over 6 present tags: 2 rounds, every rare tag got its 2 frames (all it has)
+    assert counts == {"evening": 2, "night": 2, "rain": 2, "dusty": 2}
+    # seeded and deterministic
+    assert [f.rel for f in select_calibration_frames(train, evals, config)] == [
+        f.rel for f in chosen
+    ]
+    other = select_calibration_frames(train, evals, CalibrationConfig(frames=12, seed=4))
+    assert [f.rel for f in other] != [f.rel for f in chosen]
+    # unstratified draws are a plain seeded shuffle: the rare conditions are not guaranteed
+    plain = select_calibration_frames(train, evals, CalibrationConfig(frames=12, stratify="none"))
+    assert len(plain) == 12 and len({f.rel for f in plain}) == 12
+    # fewer candidates than requested: all of them, once
+    everything = select_calibration_frames(train, evals, CalibrationConfig(frames=500))
+    assert sorted(f.rel for f in everything) == sorted(f.rel for f in train)
+
+
+def test_calibration_selection_errors() -> None:
+    train = [_frame(i, "train") for i in range(4)]
+    evals = [_frame(100, "test")]
+    with pytest.raises(RecipeError, match="no frames to calibrate on"):
+        select_calibration_frames(train + evals, evals, CalibrationConfig(split="val"))
+    with pytest.raises(RecipeError, match="the split the accuracy is measured on"):
+        select_calibration_frames(train + evals, evals, CalibrationConfig(split="test"))
+    # the same file listed under train and used as an eval frame: leakage
+    leaked = Frame(**{**evals[0].__dict__, "split": "train"})
+    with pytest.raises(RecipeError, match="also eval frames"):
+        select_calibration_frames([*train, leaked], evals, CalibrationConfig())
+
+
+def test_config_and_order_errors(tmp_path: Path, dataset: dict) -> None:
+    with pytest.raises(ValidationError):
+        quantize.QuantizeConfig.model_validate({"calibration": {"method": "kl-divergence"}})
+    with pytest.raises(ValidationError):
+        quantize.QuantizeConfig.model_validate({"calibration": {"frames": 0}})
+    with pytest.raises(ValidationError, match=r"needs activation_type int8"):
+        quantize.QuantizeConfig.model_validate({"target": "tensorrt", "activation_type": "uint8"})
+    with pytest.raises(ValidationError):
+        quantize.QuantizeConfig.model_validate({"tensorrt_version": "eight"})
+    ctx = _ctx(tmp_path, dataset, None)
+    with pytest.raises(RecipeError, match="quantize must come after export"):
+        quantize.apply(quantize.QuantizeConfig(), ctx)
+    with pytest.raises(RecipeError, match="opset"):
+        quantize.settings_for(quantize.QuantizeConfig(target="tensorrt"), opset=12)
+
+
+# ------------------------------------------------------------------ presets
+
+
+def test_onnxruntime_preset_shrinks_the_file(tmp_path: Path, dataset: dict, models) -> None:
+    ctx, result = _quantize(tmp_path, dataset, models["argmax"])
+    assert ctx.onnx_path == tmp_path / "model.int8.onnx"
+    assert ctx.precision == "int8"
+    checks = result.checks
+    assert checks["bytes_int8"] <= 0.35 * checks["bytes_float"]
+    assert len(checks["calibration"]["frames"]) == 4
+    assert checks["calibration"]["method"] == "minmax"
+    assert {"day", "evening", "night", "rain"} <= set(checks["calibration"]["tags"])
+    worst = checks["worst_tensors_sqnr"]
+    assert len(worst) == 10 and all(isinstance(w["sqnr_db"], float) for w in worst)
+    assert [w["sqnr_db"] for w in worst] == sorted(w["sqnr_db"] for w in worst)
+    assert (
+        checks["qdq"]["weights"]["count"] > 0 and checks["qdq"]["weights"]["zero_points_all_zero"]
+    )
+    # weights are stored as int8 initializers
+    graph = onnx.load(str(ctx.onnx_path))
+    assert any(i.data_type == onnx.TensorProto.INT8 for i in graph.graph.initializer)
+    labels = ort.InferenceSession(str(ctx.onnx_path)).run(
+        None, {"image": normalise_batch(dataset["images"][dataset["frames"][0].rel][None])}
+    )[0]
+    assert labels.shape == (1, *SIZE)
+    assert ctx.notes and "onnxruntime preset" in ctx.notes[0]
+
+
+def test_tensorrt_preset_symmetric_and_calibration_cache(
+    tmp_path: Path, dataset: dict, models
+) -> None:
+    ctx, result = _quantize(
+        tmp_path,
+        dataset,
+        models["argmax"],
+        target="tensorrt",
+        tensorrt_calibration_cache=True,
+        calibration={"frames": 4, "method": "percentile", "percentile": 99.99},
+    )
+    assert result.checks["calibration"]["method"] == "percentile"
+    graph = onnx.load(str(ctx.onnx_path))
+    inits = {i.name: numpy_helper.to_array(i) for i in graph.graph.initializer}
+    qdq = [n for n in graph.graph.node if n.op_type in ("QuantizeLinear", "DequantizeLinear")]
+    zero_points = [inits[n.input[2]] for n in qdq if len(n.input) > 2]
+    assert zero_points and all((z == 0).all() for z in zero_points)
+    assert all(result.checks["qdq"][k]["zero_points_all_zero"] for k in ("activations", "weights"))
+    # weights kept in float behind their own Q→DQ pair; every residual Add input dequantized
+    assert any(n.op_type == "QuantizeLinear" and n.input[0] in inits for n in qdq)
+    assert not any(v.dtype == np.int8 and v.ndim == 4 for v in inits.values())
+    producers = {o: n for n in graph.graph.node for o in n.output}
+    adds = [n for n in graph.graph.node if n.op_type == "Add"]
+    assert adds and all(producers[i].op_type == "DequantizeLinear" for n in adds for i in n.input)
+    assert any("weights kept in float with Q/DQ pairs" in note for note in ctx.notes)
+    assert any("trtexec --onnx=model.int8.onnx --int8 --fp16" in note for note in ctx.notes)
+    assert any("trtexec --onnx=model.onnx --int8 --calib=calibration.cache" in n for n in ctx.notes)
+
+    cache = ctx.extra_files["calibration.cache"]
+    assert cache.read_text().splitlines()[0] == "TRT-8601-EntropyCalibration2"
+    parsed = quantize.read_tensorrt_cache(cache)
+    used = {
+        name: float(value)
+        for name, value in (
+            line.rsplit(": ", 1)
+            for line in ctx.extra_files["dynamic_range.txt"].read_text().splitlines()
+        )
+    }
+    assert parsed.keys() == used.keys() and len(used) > 50
+    for name, amax in used.items():
+        assert parsed[name] == pytest.approx(amax, rel=1e-6)  # float32 round trip of amax/127
+    assert 0.9 < parsed["image"] <= 1.0  # inputs are normalised to [-1, 1]
+    clipped = [v for k, v in parsed.items() if k.endswith("Clip_output_0")]
+    assert clipped and max(clipped) <= 6.0 + 1e-5  # ReLU6 outputs never exceed 6
+
+
+def test_tensorrt_cache_format(tmp_path: Path) -> None:
+    path = quantize.write_tensorrt_cache(
+        {"input:0": 1.0, "x": 127.0 / 128.0}, tmp_path / "c.cache", "10.14.1"
+    )
+    lines = path.read_text().splitlines()
+    assert lines[0] == "TRT-101401-EntropyCalibration2"
+    assert "input:0: 3c010204" in lines  # float32 bits of 1/127, big-endian hex
+    assert quantize.read_tensorrt_cache(path) == pytest.approx({"input:0": 1.0, "x": 127 / 128})
+
+
+# ------------------------------------------------------------------ accuracy budget
+
+
+def test_accuracy_fallback_fails_with_the_numbers(tmp_path: Path, dataset: dict, models) -> None:
+    with pytest.raises(RecipeError) as info:
+        _quantize(
+            tmp_path, dataset, models["argmax"], accuracy={"max_miou_drop": 0.0, "max_excluded": 3}
+        )
+    message = str(info.value)
+    assert "mIoU drop is" in message and "budget of 0.0 pp" in message
+    assert "keeping 3 node(s) in float" in message and "max_excluded 3" in message
+
+
+def test_accuracy_fallback_excludes_nodes_until_the_budget_holds(
+    tmp_path: Path, dataset: dict, models
+) -> None:
+    # backbone in float (user exclusion), the head quantized: a drop that exclusions can fix
+    _, result = _quantize(
+        tmp_path,
+        dataset,
+        models["argmax"],
+        exclude=["/backbone/*"],
+        accuracy={"max_miou_drop": 0.0, "max_excluded": 20, "method": "sqnr"},
+    )
+    accuracy = result.checks["accuracy"]
+    assert accuracy["rounds"][0]["miou_drop_pp"] > 0.0  # quantizing the head did cost labels
+    assert accuracy["miou_drop_pp"] <= 0.0
+    assert accuracy["reference"] == "float ONNX"
+    excluded = result.checks["excluded"]
+    assert excluded[0]["pattern"] == "/backbone/*" and len(excluded[0]["nodes"]) > 50
+    auto = excluded[1:]
+    assert auto and all(isinstance(e["sqnr_db"], float) and e["reason"] for e in auto)
+    assert all(not e["node"].startswith("/backbone/") for e in auto)
+    assert len(accuracy["rounds"]) >= 2
+    assert f"{len(auto) + len(excluded[0]['nodes'])} node(s) kept in float" in result.summary
+
+
+# ------------------------------------------------------------------ CLE, bias correction, FP16
+
+
+def test_cle_leaves_float_outputs_unchanged(tmp_path: Path, dataset: dict, models) -> None:
+    pre = tmp_path / "pre.onnx"
+    quant_pre_process(str(models["logits"]), str(pre))
+    equalized, report = equalize(onnx.load(str(pre)))
+    onnx.checker.check_model(equalized)
+    stats = report.to_dict()
+    assert stats["pairs"] >= 30 and stats["clips_rewritten_as_relu_min"] > 0
+    assert stats["range_ratio_after_median"] < stats["range_ratio_before_median"] / 3
+    out = tmp_path / "cle.onnx"
+    onnx.save(equalized, str(out))
+    x = normalise_batch(np.stack([dataset["images"][f.rel] for f in dataset["frames"][:2]]))
+    before = ort.InferenceSession(str(pre)).run(None, {"image": x[:1]})[0]
+    after = ort.InferenceSession(str(out)).run(None, {"image": x[:1]})[0]
+    scale = max(1.0, float(np.abs(before).max()))
+    assert np.abs(after - before).max() <= 2e-5 * scale
+
+
+def test_equalize_and_bias_correction_in_the_step(tmp_path: Path, dataset: dict, models) -> None:
+    ctx, result = _quantize(
+        tmp_path, dataset, models["argmax"], equalize=True, bias_correction=True, per_channel=False
+    )
+    assert result.checks["equalization"]["pairs"] >= 30
+    corrected = result.checks["bias_correction"]
+    assert corrected["convs"] > 30 and corrected["max_abs_shift"] > 0
+    assert ctx.onnx_path is not None and ctx.onnx_path.exists()
+
+
+def test_fp16_outputs_close_to_fp32(tmp_path: Path, dataset: dict, models) -> None:
+    ctx = _ctx(tmp_path, dataset, models["logits"])
+    result = fp16.apply(fp16.Fp16Config(), ctx)
+    assert ctx.onnx_path == tmp_path / "model.fp16.onnx" and ctx.precision == "fp16"
+    graph = onnx.load(str(ctx.onnx_path))
+    assert graph.graph.output[0].type.tensor_type.elem_type == onnx.TensorProto.FLOAT
+    x = normalise_batch(dataset["images"][dataset["frames"][0].rel][None])
+    logits = ort.InferenceSession(str(models["logits"])).run(None, {"image": x})[0]
+    checks = result.checks
+    assert checks["max_abs_diff"] <= 0.05 * float(np.abs(logits).max())
+    assert checks["label_agreement"] >= 0.9
+    assert "onnxruntime" in checks["runtime"] and "CPUExecutionProvider" in checks["runtime"]
+    assert any("GPU" in note for note in ctx.notes)
+    assert result.checks["bytes_fp16"] < 0.6 * result.checks["bytes_fp32"]
+
+
+@pytest.mark.parametrize(
+    ("cin", "cout", "kernel", "stride", "dilation", "pad", "group"),
+    [
+        (8, 16, 3, 1, 1, 1, 1),
+        (12, 12, 3, 2, 1, 1, 12),
+        (12, 12, 3, 1, 2, 2, 12),
+        (6, 4, 3, 2, 1, 1, 2),
+    ],
+)
+def test_bias_correction_shift_is_the_mean_conv_output(
+    cin: int, cout: int, kernel: int, stride: int, dilation: int, pad: int, group: int
+) -> None:
+    """The tap-mean shortcut equals mean(conv(x, ΔW)) computed by a real convolution."""
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(2, cin, 13, 17)).astype(np.float32)
+    delta = rng.normal(size=(cout, cin // group, kernel, kernel)).astype(np.float32)
+    node = onnx.helper.make_node(
+        "Conv",
+        ["x", "w"],
+        ["y"],
+        pads=[pad] * 4,
+        strides=[stride] * 2,
+        dilations=[dilation] * 2,
+        group=group,
+    )
+    conv = torch.nn.functional.conv2d(
+        torch.from_numpy(x),
+        torch.from_numpy(delta),
+        stride=stride,
+        padding=pad,
+        dilation=dilation,
+        groups=group,
+    )
+    expected = conv.mean(dim=(0, 2, 3)).numpy()
+    assert np.abs(_conv_delta(x, delta, node) - expected).max() < 1e-5

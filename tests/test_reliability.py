@@ -1,0 +1,204 @@
+"""Release-pipeline guarantees: atomic artefacts under kills, a lock per output, reproducible
+bytes, verifiable reports, untrusted checkpoints, and a recipe loader that never crashes."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import write_recipe
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from cmsnet_export.checkpoint import load_checkpoint, save_checkpoint
+from cmsnet_export.cli import main
+from cmsnet_export.errors import CmsnetError, RecipeError
+from cmsnet_export.models import build
+from cmsnet_export.recipe import load_recipe
+
+EXACT = "  - remove: {softmax: argmax}\n  - fuse_bn: {}\n  - export: {opset: 17}\n"
+
+
+def _slow_recipe(tmp_path: Path, checkpoint: Path, data: Path, name: str = "slow") -> Path:
+    """A recipe whose timing phase runs for minutes, in its own folder (same output name)."""
+    (tmp_path / "slow-recipes").mkdir(exist_ok=True)
+    recipe = write_recipe(tmp_path / "slow-recipes" / f"{name}.yaml", checkpoint, data, EXACT)
+    recipe.write_text(recipe.read_text().replace("iterations: 3", "iterations: 100000"))
+    return recipe
+
+
+def _start(recipe: Path, out: Path) -> subprocess.Popen[str]:
+    env = {**os.environ, "CMSNET_QUIET": "1", "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen(
+        [sys.executable, "-m", "cmsnet_export", str(recipe), "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+    )  # fmt: skip
+
+
+def _wait_for(proc: subprocess.Popen[str], text: str, timeout: float = 120) -> str:
+    seen = ""
+    deadline = time.time() + timeout
+    assert proc.stdout is not None
+    while time.time() < deadline:
+        line = proc.stdout.readline()
+        if not line and proc.poll() is not None:
+            break
+        seen += line
+        if text in line:
+            return seen
+    proc.kill()
+    raise AssertionError(f"never saw {text!r}; output:\n{seen}")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_kill_during_timing_keeps_previous_artefact(
+    sig: signal.Signals, tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "out"
+    good = write_recipe(tmp_path / "slow.yaml", tiny_checkpoint, tiny_data, EXACT)
+    main([str(good), "--out", str(out)])
+    before = (out / "slow" / "report.json").read_bytes()
+    recipe = _slow_recipe(tmp_path, tiny_checkpoint, tiny_data)
+    proc = _start(recipe, out)
+    _wait_for(proc, "timing reference and artefact")
+    proc.send_signal(sig)
+    proc.wait(timeout=60)
+    assert proc.returncode != 0
+    assert (out / "slow" / "report.json").read_bytes() == before  # the previous one, intact
+    leftovers = [p.name for p in out.iterdir() if p.name.startswith(".slow.tmp")]
+    if sig == signal.SIGTERM:
+        assert leftovers == []  # cleaned on the way out
+    # a SIGKILLed run's hidden folder never looks finished, and the next run removes it
+    main([str(good), "--out", str(out)])
+    assert not [p for p in out.iterdir() if p.name.startswith(".slow.tmp")]
+
+
+def test_second_writer_fails_clearly_while_first_runs(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    recipe = _slow_recipe(tmp_path, tiny_checkpoint, tiny_data, name="locked")
+    proc = _start(recipe, out)
+    try:
+        _wait_for(proc, "step 1/3")
+        with pytest.raises(SystemExit) as exc:
+            main([str(recipe), "--out", str(out)])
+        assert exc.value.code == 2
+        assert "another run (pid" in capsys.readouterr().err
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
+    assert not (out / "locked").exists()
+
+
+def test_same_recipe_twice_gives_same_bytes_and_numbers(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    recipe = write_recipe(tmp_path / "repro.yaml", tiny_checkpoint, tiny_data, EXACT)
+    reports = []
+    for run in ("a", "b"):
+        main([str(recipe), "--out", str(tmp_path / run)])
+        reports.append(json.loads((tmp_path / run / "repro" / "report.json").read_text()))
+    a, b = reports
+    assert a["artifact_sha256"] == b["artifact_sha256"]
+    assert a["accuracy"]["artifact"] == b["accuracy"]["artifact"]
+    assert a["data"]["eval_frames"] == b["data"]["eval_frames"]
+    assert a["environment"]["packages"]["torch"] and a["recipe"]["seed"] == 0
+
+
+def test_verify_detects_a_swapped_artefact(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    recipe = write_recipe(tmp_path / "v.yaml", tiny_checkpoint, tiny_data, EXACT)
+    main([str(recipe), "--out", str(tmp_path / "out")])
+    folder = tmp_path / "out" / "v"
+    main(["verify", str(folder)])
+    assert "verified" in capsys.readouterr().err
+    with open(folder / "model.onnx", "ab") as f:
+        f.write(b"\0")
+    with pytest.raises(SystemExit) as exc:
+        main(["verify", str(folder)])
+    assert exc.value.code == 2
+    assert "model.onnx does not match its sha256" in capsys.readouterr().err
+
+
+def test_legacy_checkpoints_need_an_explicit_flag(tmp_path: Path) -> None:
+    model = build("CM3", input_size=(65, 97))
+    safe = save_checkpoint(model, tmp_path / "m.safetensors")
+    legacy = tmp_path / "m.pt"
+    torch.save(model.state_dict(), legacy)
+    legacy.with_suffix(".json").write_text(safe.with_suffix(".json").read_text())
+    with pytest.raises(CmsnetError, match="pickles and can run code"):
+        load_checkpoint(legacy)
+    assert load_checkpoint(legacy, allow_pickle=True).config.name == "CM3"
+    evil = tmp_path / "evil.pt"
+    torch.save({"x": object()}, evil)  # not loadable with weights_only=True
+    with pytest.raises(CmsnetError, match="cannot read legacy checkpoint"):
+        load_checkpoint(evil, allow_pickle=True, expected=model.config)
+
+
+def test_nan_weights_are_refused(tmp_path: Path) -> None:
+    model = build("CM3", input_size=(65, 97))
+    with torch.no_grad():
+        model.classifier.weight[0, 0] = float("inf")
+    path = save_checkpoint(model, tmp_path / "m.safetensors")
+    with pytest.raises(CmsnetError, match=r"NaN or Inf in tensors classifier\.weight"):
+        load_checkpoint(path)
+
+
+def test_class_count_mismatch_names_tensors(tmp_path: Path) -> None:
+    path = save_checkpoint(
+        build("CM3", num_classes=4, input_size=(65, 97)), tmp_path / "m.safetensors"
+    )
+    with pytest.raises(CmsnetError, match="num_classes: file has 4, expected 10"):
+        load_checkpoint(path, expected=build("CM3").config)
+
+
+def test_output_name_cannot_escape_the_output_folder(tmp_path: Path) -> None:
+    path = tmp_path / "r.yaml"
+    path.write_text("name: ../../etc\nmodel: {checkpoint: x.safetensors}\nsteps: [export: {}]\n")
+    with pytest.raises(RecipeError, match="name: String should match pattern"):
+        load_recipe(path)
+
+
+yaml_scalars = st.one_of(st.none(), st.booleans(), st.integers(-5, 5), st.text(max_size=6))
+yaml_values = st.recursive(
+    yaml_scalars,
+    lambda children: st.one_of(
+        st.lists(children, max_size=3), st.dictionaries(st.text(max_size=8), children, max_size=3)
+    ),
+    max_leaves=10,
+)
+step_names = st.sampled_from(
+    ["remove", "fuse_bn", "export", "quantize", "fp16", "output_stride", "x"]
+)
+
+
+@settings(
+    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    top=st.dictionaries(
+        st.sampled_from(["name", "model", "data", "report", "seed", "zz"]), yaml_values, max_size=4
+    ),
+    steps=st.lists(st.dictionaries(step_names, yaml_values, min_size=1, max_size=2), max_size=4),
+    raw=st.binary(max_size=40),
+)
+def test_recipe_loader_either_loads_or_raises_our_error(
+    tmp_path: Path, top: dict, steps: list, raw: bytes
+) -> None:
+    import yaml
+
+    for text in (yaml.safe_dump({**top, "steps": steps}), raw.decode("latin-1")):
+        path = tmp_path / "r.yaml"
+        path.write_text(text, encoding="utf-8")
+        with contextlib.suppress(RecipeError):
+            load_recipe(path)
