@@ -296,7 +296,7 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
                 "artifact": art_predictor.prepare(frames_batch),
             },
             batch=batch,
-            iterations=lat.iterations,
+            iterations=lat.iterations if batch == 1 else (lat.iterations_batched or lat.iterations),
             warmup=lat.warmup,
             threads=lat.threads,
         )

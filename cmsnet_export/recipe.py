@@ -42,7 +42,10 @@ class DataRef(_Strict):
 
 
 class LatencyConfig(_Strict):
-    iterations: int = Field(500, ge=1)
+    iterations: int = Field(500, ge=1, description="timed runs at batch 1 (the thesis used 500)")
+    iterations_batched: int | None = Field(
+        None, ge=1, description="timed runs at batch sizes > 1 (default: iterations)"
+    )
     warmup: int = Field(20, ge=0)
     batches: list[int] = Field(default_factory=lambda: [1, 4], min_length=1)
     threads: int = Field(2, ge=1)

@@ -36,7 +36,9 @@ th, td { border-bottom: 1px solid var(--line); padding: 4px 10px; text-align: ri
 th { background: #f7f8fa; font-weight: 600; }
 td:first-child, th:first-child, td.text, th.text { text-align: left; }
 tr.best td { background: #eaf6ee; font-weight: 600; }
-tr.pareto td:first-child::after { content: " ◆"; color: var(--accent); }
+.scroll { overflow-x: auto; }
+table.compare { font-size: 13px; }
+table.compare td, table.compare th { white-space: nowrap; padding: 4px 7px; }
 .figures { display: flex; flex-wrap: wrap; gap: 18px; align-items: flex-start; }
 figure { margin: 0; }
 figure svg, figure img { max-width: 100%; height: auto; display: block; }
@@ -52,15 +54,23 @@ def esc(value: object) -> str:
 
 
 def table_html(
-    header: Sequence[str], rows: Sequence[Sequence[object]], classes: Sequence[str] = ()
+    header: Sequence[str],
+    rows: Sequence[Sequence[object]],
+    classes: Sequence[str] = (),
+    table_class: str = "",
 ) -> str:
     """An HTML table; cells are escaped; ``classes`` gives each row's class attribute."""
-    head = "".join(f"<th>{esc(h)}</th>" for h in header)
+    text_columns = {j for row in rows for j, c in enumerate(row) if not _NUMBER.match(str(c))}
+    head = "".join(
+        f'<th class="text">{esc(h)}</th>' if j in text_columns else f"<th>{esc(h)}</th>"
+        for j, h in enumerate(header)
+    )
     body = []
     for i, row in enumerate(rows):
         cls = f' class="{esc(classes[i])}"' if i < len(classes) and classes[i] else ""
         body.append(f"<tr{cls}>" + "".join(_cell(c) for c in row) + "</tr>")
-    return f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
+    attr = f' class="{esc(table_class)}"' if table_class else ""
+    return f"<table{attr}><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
 
 
 _NUMBER = re.compile(r"^[-+×]?[\d,.]+( ?%| pp)?$|^[–◆]?$")
@@ -372,7 +382,7 @@ def render_compare_html(
         )
         for r in rows
     ]
-    parts.append(table_html(header, cells, classes))
+    parts.append(f'<div class="scroll">{table_html(header, cells, classes, "compare")}</div>')
     if notes:
         parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{esc(n)}</li>" for n in notes) + "</ul>")
     return page(title, "".join(parts))

@@ -11,7 +11,7 @@ data:
   sample_seed: 0
 init: ../../artifacts/checkpoints/cm3.safetensors
 output: ../../artifacts/checkpoints/cm0.safetensors
-epochs: 10
+epochs: 6
 batch_size: 4
 lr: 0.003
 momentum: 0.9

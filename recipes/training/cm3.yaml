@@ -16,3 +16,4 @@ momentum: 0.9
 class_weights: median_frequency
 val_every: 5
 seed: 0
+threads: 1                    # leaves a core free; the digest ignores threads, so a run resumes

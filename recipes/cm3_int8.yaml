@@ -1,0 +1,21 @@
+# CM3 in INT8 (QDQ, per-channel weights) for ONNX Runtime on the CPU, calibrated on Kamino frames.
+# Exact removals and BN fusion first; the accuracy budget keeps the most sensitive tensors in
+# float if the quantized model loses more than 0.3 pp mIoU.
+name: cm3_int8
+model:
+  checkpoint: ../artifacts/checkpoints/cm3.safetensors
+  arrangement: CM3
+data:
+  root: null            # a Kamino root, or null for the built-in generated sample (said loudly)
+  eval_split: test
+steps:
+  - remove: {softmax: argmax, dropout: true}
+  - fuse_bn: {}
+  - export: {opset: 17, simplify: true, dynamic_batch: true}
+  - quantize:
+      calibration: {frames: 32, split: train, stratify: condition, method: minmax, seed: 0}
+      per_channel: true
+      target: onnxruntime
+      accuracy: {max_miou_drop: 0.3, max_excluded: 20}
+report:
+  latency: {iterations: 500, iterations_batched: 100, warmup: 20, batches: [1, 4], threads: 2}
