@@ -4,9 +4,9 @@ The report's latency is measured on the build machine; what matters is the targe
 board in a vehicle). This module is the report's timing harness on its own: it imports only the
 standard library and numpy at import time, and the runtime (ONNX Runtime or OpenVINO) when it
 runs, so it works from an installed package with ``--no-deps`` or as this one file copied to the
-target (``python bench.py model.onnx``). The statistics are the report's
-(:func:`cmsnet_export.latency.stats`); when that module cannot be imported (its progress bar
-needs rich) an identical private copy is used. The JSON it writes carries the artefact's sha256,
+target (``python bench.py model.onnx``). It is also the home of the
+dependency-free measurement primitives the report uses (:func:`stats`, :func:`cpu_name`,
+:func:`sha256`), so a number on the target and in a report is computed by the same code. The JSON it writes carries the artefact's sha256,
 so ``cmsnet-export compare`` can put the target's latency in place of the report's.
 """
 
@@ -47,10 +47,10 @@ except ImportError:  # copied alone to a target
             self.message, self.path = message, path
 
 
-def _local_stats(
+def stats(
     times_ms: Sequence[float] | np.ndarray, batch: int, runtime: str, threads: int
 ) -> dict[str, Any]:
-    """A copy of :func:`cmsnet_export.latency.stats` for when that module cannot be imported."""
+    """The thesis's latency statistics (mean, std in % of the mean, percentiles, FPS)."""
     t = np.asarray(times_ms, dtype=np.float64)
     mean = float(t.mean())
     std = float(t.std(ddof=1)) if len(t) > 1 else 0.0
@@ -70,14 +70,6 @@ def _local_stats(
         "fps": 1000.0 * batch / mean if mean else 0.0,
         "samples_ms": [round(float(x), 3) for x in t],
     }
-
-
-def stats_function() -> Callable[..., dict[str, Any]]:
-    try:
-        from .latency import stats
-    except ImportError:
-        return _local_stats
-    return stats
 
 
 def cpu_name() -> str:
@@ -233,7 +225,6 @@ def bench(
         raise CmsnetError("iterations must be ≥ 1 and warmup ≥ 0")
     if not batches or any(b < 1 for b in batches):
         raise CmsnetError(f"batch sizes must be ≥ 1, got {list(batches)}")
-    stats = stats_function()
     runner = _Runner(path, runtime, providers, threads)
     latency: dict[str, dict[str, Any]] = {}
     skipped: dict[str, str] = {}

@@ -386,11 +386,19 @@ def schema() -> None:
     typer.echo(json.dumps(json_schema(), indent=2))
 
 
+def quiet_onnxruntime() -> None:
+    """ONNX Runtime warns about every unused initializer quantization leaves; keep errors only."""
+    import onnxruntime
+
+    onnxruntime.set_default_logger_severity(3)
+
+
 def main(argv: list[str] | None = None) -> None:
     args = list(sys.argv[1:] if argv is None else argv)
     if args and args[0].endswith((".yaml", ".yml")):
         args.insert(0, "run")
     logging.basicConfig(format="warning: %(message)s", level=logging.WARNING)
+    quiet_onnxruntime()
     try:
         # typer (non-standalone) turns Ctrl-C/SIGTERM into a returned 130 and `Exit(n)` into n
         code = app(args, standalone_mode=False)

@@ -8,7 +8,6 @@ the report calls speedup.
 from __future__ import annotations
 
 import os
-import platform
 import resource
 import time
 from collections.abc import Callable, Mapping
@@ -16,33 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from .progress import progress_bar
+from .bench import stats
 
 Runner = Callable[[np.ndarray], object]
-
-
-def stats(
-    times_ms: list[float] | np.ndarray, batch: int, runtime: str, threads: int
-) -> dict[str, Any]:
-    t = np.asarray(times_ms, dtype=np.float64)
-    mean = float(t.mean())
-    std = float(t.std(ddof=1)) if len(t) > 1 else 0.0
-    return {
-        "runtime": runtime,
-        "threads": threads,
-        "batch": batch,
-        "iterations": len(t),
-        "mean_ms": mean,
-        "std_ms": std,
-        "std_pct": 100 * std / mean if mean else 0.0,
-        "min_ms": float(t.min()),
-        "p50_ms": float(np.percentile(t, 50)),
-        "p90_ms": float(np.percentile(t, 90)),
-        "p99_ms": float(np.percentile(t, 99)),
-        "max_ms": float(t.max()),
-        "fps": 1000.0 * batch / mean if mean else 0.0,
-        "samples_ms": [round(float(x), 3) for x in t],
-    }
 
 
 def time_interleaved(
@@ -58,6 +33,8 @@ def time_interleaved(
     ``runners`` maps a name to (callable, runtime name); ``inputs`` holds each runner's batch,
     already in its own layout, so only inference is timed.
     """
+    from .progress import progress_bar  # rich: keep this module importable without it
+
     names = list(runners)
     samples: dict[str, list[float]] = {n: [] for n in names}
     for _ in range(warmup):
@@ -86,14 +63,3 @@ def rss_mb() -> float:
 
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()

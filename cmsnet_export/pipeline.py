@@ -10,7 +10,6 @@ from __future__ import annotations
 import copy
 import datetime as dt
 import fcntl
-import hashlib
 import json
 import os
 import shutil
@@ -23,12 +22,13 @@ from typing import Any
 
 import numpy as np
 
+from .bench import cpu_name, sha256
 from .checkpoint import load_checkpoint
 from .data.kamino import Frame, load_frames
 from .data.sample import builtin_sample, resolve_data
 from .errors import CmsnetError
 from .evaluate import evaluate
-from .latency import cpu_model, peak_rss_mb, rss_mb, time_interleaved
+from .latency import peak_rss_mb, rss_mb, time_interleaved
 from .metrics import ConfusionMatrix, scores
 from .models import arrangement, count_macs, count_params, count_params_keras, layer_table
 from .onnx_graph import conv_macs, io_description
@@ -38,14 +38,6 @@ from .runtimes import OrtPredictor, TorchPredictor
 from .steps import STEPS, StepContext
 
 Log = Callable[[str], None]
-
-
-def sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 @contextmanager
@@ -151,8 +143,8 @@ def run_recipe(
     return final
 
 
-def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
-    started = time.time()
+def build_context(recipe: Recipe, workdir: Path, log: Log = print) -> StepContext:
+    """Checkpoint, data and eval frames of a recipe, ready for its steps (benchmarks use it too)."""
     checkpoint = load_checkpoint(
         recipe.model.checkpoint, allow_pickle=recipe.model.allow_legacy_checkpoint
     )
@@ -165,8 +157,7 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
             f"{recipe.model.arrangement}",
             recipe.model.checkpoint,
         )
-    config = checkpoint.config
-    input_size = tuple(config.input_size)
+    input_size = checkpoint.config.input_size
     data = (
         resolve_data(recipe.data.root, strict=recipe.data.strict)
         if recipe.data.root is not None
@@ -174,15 +165,12 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
     )
     log(f"data: {data.source}")
     cache = FrameCache(input_size, recipe.data.strict, log)
-    eval_frames = data.split(recipe.data.eval_split)[: recipe.data.eval_frames]
-    eval_frames, eval_images, eval_labels = cache(eval_frames)
-    reference = checkpoint.model
-    model = copy.deepcopy(reference)
-    ctx = StepContext(
-        model=model,
-        reference=reference,
+    eval_frames, _, _ = cache(data.split(recipe.data.eval_split)[: recipe.data.eval_frames])
+    return StepContext(
+        model=copy.deepcopy(checkpoint.model),
+        reference=checkpoint.model,
         class_names=checkpoint.class_names,
-        input_size=input_size,  # type: ignore[arg-type]
+        input_size=input_size,
         workdir=workdir,
         data=data,
         eval_frames=eval_frames,
@@ -191,6 +179,14 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
         threads=recipe.report.latency.threads,
         log=log,
     )
+
+
+def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
+    started = time.time()
+    ctx = build_context(recipe, workdir, log)
+    reference, data, input_size = ctx.reference, ctx.data, ctx.input_size
+    eval_frames, eval_images, eval_labels = ctx.load(ctx.eval_frames)
+    config = reference.config
     step_reports = []
     for i, step in enumerate(recipe.steps):
         log(f"step {i + 1}/{len(recipe.steps)}: {step.name}")
@@ -227,6 +223,7 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
             "arrangement": config.name,
             "config": config.model_dump(mode="json"),
             "checkpoint": str(recipe.model.checkpoint),
+            "training": _training_summary(recipe.model.checkpoint),
             "checkpoint_sha256": sha256(recipe.model.checkpoint),
             "params": count_params(reference),
             "params_keras": count_params_keras(reference),
@@ -255,7 +252,7 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
         eval_frames,
         eval_images,
         eval_labels,
-        checkpoint.class_names,
+        ctx.class_names,
         keep_predictions=recipe.report.examples,
     )
     ref, art = results["reference"], results["artifact"]
@@ -271,7 +268,7 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
         "pixel_agreement": art.agreement,
     }
     report["verification"] = verification_record(
-        art_predictor, eval_frames, eval_images, eval_labels, checkpoint.class_names
+        art_predictor, eval_frames, eval_images, eval_labels, ctx.class_names
     )
     # --- latency, interleaved, same inputs and threads
     log("timing reference and artefact (interleaved)")
@@ -349,11 +346,18 @@ def verification_record(
 def _write_html(
     report: dict[str, Any], results: Any, images: np.ndarray, labels: np.ndarray, workdir: Path
 ) -> None:
-    try:
-        from .report.html import write_html
-    except ImportError:
-        return
+    from .report.html import write_html
+
     write_html(report, workdir / "report.html", examples=(images, labels, results))
+
+
+def _training_summary(checkpoint: Path) -> dict[str, Any]:
+    """What the checkpoint's sidecar says about how it was trained (for traceability)."""
+    sidecar = checkpoint.with_suffix(".json")
+    if not sidecar.is_file():
+        return {}
+    meta = json.loads(sidecar.read_text())
+    return {k: meta.get(k) for k in ("seed", "epochs", "steps", "data") if k in meta}
 
 
 def _drop(reference: float | None, artifact: float | None) -> float | None:
@@ -385,7 +389,7 @@ def environment(threads: int) -> dict[str, Any]:
     return {
         "packages": packages,
         "python": platform.python_version(),
-        "cpu": cpu_model(),
+        "cpu": cpu_name(),
         "cores": os.cpu_count(),
         "machine": platform.machine(),
         "threads": threads,

@@ -71,6 +71,9 @@ class TrainConfig(BaseModel):
     weight_decay: float = Field(4e-5, ge=0)
     poly_power: float = Field(0.9, gt=0)
     class_weights: Literal["none", "median_frequency"] | list[float] = "none"
+    class_weight_power: float = Field(
+        0.25, gt=0, le=1, description="exponent of median-frequency weights (1 = Eigen & Fergus)"
+    )
     augment: AugmentConfig = AugmentConfig()
     val_every: int = Field(5, ge=1, description="epochs between validation runs")
     seed: int = 0
@@ -120,6 +123,12 @@ def augment_batch(
 
 
 def _class_weights(config: TrainConfig, labels: np.ndarray) -> torch.Tensor | None:
+    """Explicit weights, or median-frequency balancing raised to ``class_weight_power``.
+
+    Plain median-frequency weights (power 1) give a 70 %-of-pixels background a weight near 0.01
+    next to cones and persons, and a network trained from scratch then stops predicting
+    background at all; a power of 0.25 keeps rare classes heard without that collapse.
+    """
     if config.class_weights == "none":
         return None
     if isinstance(config.class_weights, list):
@@ -131,7 +140,8 @@ def _class_weights(config: TrainConfig, labels: np.ndarray) -> torch.Tensor | No
     freq = np.bincount(labels.reshape(-1), minlength=config.num_classes).astype(np.float64)
     freq = freq / freq.sum()
     present = freq > 0
-    weights = np.where(present, np.median(freq[present]) / np.where(present, freq, 1), 0.0)
+    ratio = np.median(freq[present]) / np.where(present, freq, 1)
+    weights = np.where(present, ratio**config.class_weight_power, 0.0)
     return torch.tensor(np.clip(weights, 0, 10), dtype=torch.float32)
 
 

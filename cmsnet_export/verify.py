@@ -10,12 +10,12 @@ import json
 from pathlib import Path
 from typing import Any
 
+from .bench import sha256
 from .data.kamino import load_frames
 from .data.labelme import CLASSES
 from .data.sample import builtin_sample, resolve_data
 from .errors import CmsnetError
 from .metrics import ConfusionMatrix, scores
-from .pipeline import sha256
 from .runtimes import OrtPredictor
 
 #: Runtimes on other machines may break argmax ties differently; more than this is not a tie.

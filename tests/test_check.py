@@ -18,11 +18,10 @@ import pytest
 from conftest import write_recipe
 from onnx import TensorProto, helper
 
-from cmsnet_export.bench import _local_stats, bench, random_input
+from cmsnet_export.bench import bench, random_input
 from cmsnet_export.check import REFERENCE, agreement_report, check
 from cmsnet_export.cli import main
 from cmsnet_export.errors import CmsnetError
-from cmsnet_export.latency import stats
 from cmsnet_export.robustness import fog, noise, robustness
 
 HAS_OPENVINO = importlib.util.find_spec("openvino") is not None
@@ -152,8 +151,6 @@ def test_bench_runs_without_the_package(artefact: Path, tmp_path: Path) -> None:
     done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert json.loads((tmp_path / "x.json").read_text())["latency"]["1"]["iterations"] == 2
-    samples = [3.0, 4.5, 4.0, 10.0]
-    assert _local_stats(samples, 2, "r", 1) == stats(samples, 2, "r", 1)
 
 
 @pytest.mark.skipif(not HAS_OPENVINO, reason="openvino is not installed (the [openvino] extra)")

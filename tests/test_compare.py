@@ -190,8 +190,8 @@ def test_no_feasible_variant_names_the_closest_constraint(
     assert decision["closest"]["name"] == "almost"
     assert decision["closest"]["constraints"] == ["min_fps"]
     assert decision["closest"]["text"] == (
-        "Closest to being met: --min-fps, by almost, which meets --max-miou-drop and "
-        "28.0 FPS (2.0 FPS short); relaxing --min-fps to 28 would admit it."
+        "Closest to being met: --min-fps, by almost, which meets --max-miou-drop but reaches "
+        "only 28.0 FPS (2.0 FPS short); relaxing --min-fps to 28 would admit it."
     )
     assert set(decision["lost"]) == {"fast_lossy", "almost", "hopeless"}
     assert "fails --min-fps 30" in decision["lost"]["hopeless"]
@@ -307,3 +307,19 @@ def test_pareto_front_is_exactly_the_undominated_rows(points: list[tuple[float, 
     assert any(r["pareto"] for r in rows)
     best = max(rows, key=lambda r: (r["fps_1"], r["miou"]))
     assert best["pareto"]
+
+
+def test_closest_variant_may_fail_both_constraints(tmp_path: Path) -> None:
+    paths = write(
+        tmp_path,
+        fake_report("near", fps=29, drop_pp=1.2),
+        fake_report("far", fps=10, drop_pp=0.1),
+    )
+    decision = compare(paths, min_fps=30, max_miou_drop=1.0)["decision"]
+    assert decision["closest"]["name"] == "near"
+    assert decision["closest"]["constraints"] == ["min_fps", "max_miou_drop"]
+    assert decision["closest"]["text"] == (
+        "Closest to being met: --min-fps and --max-miou-drop, by near, which reaches only "
+        "29.0 FPS (1.0 FPS short) and drops 1.20 pp (0.20 pp over); relaxing --min-fps to 29 "
+        "and --max-miou-drop to 1.2 would admit it."
+    )

@@ -55,6 +55,8 @@ TIE_BREAKS: tuple[str, ...] = ("fps", "miou", "size")
 #: against a 0.2 pp budget is not "250 % off" in any useful sense, so budgets below 1 pp count
 #: as 1 pp.
 DROP_SCALE_PP = 1.0
+#: Float dust (FPS computed from milliseconds) must not decide a constraint.
+EPS = 1e-6
 
 
 # --- loading --------------------------------------------------------------------------------------
@@ -299,11 +301,12 @@ def _failures(
                 "text": f"fails --min-fps {min_fps:g}: no batch-1 latency",
                 "rel": math.inf,
             }
-        elif fps < min_fps:
+        elif fps + EPS < min_fps:
             out["min_fps"] = {
                 "text": f"fails --min-fps {min_fps:g}: {fps:.1f} FPS ({min_fps - fps:.1f} FPS short)",
                 "rel": (min_fps - fps) / min_fps if min_fps > 0 else math.inf,
                 "value": fps,
+                "phrase": f"reaches only {fps:.1f} FPS ({min_fps - fps:.1f} FPS short)",
             }
     if max_drop is not None:
         drop = row.get("miou_drop_pp")
@@ -312,7 +315,7 @@ def _failures(
                 "text": f"fails --max-miou-drop {max_drop:g}: no mIoU drop in the report",
                 "rel": math.inf,
             }
-        elif drop > max_drop:
+        elif drop - EPS > max_drop:
             out["max_miou_drop"] = {
                 "text": (
                     f"fails --max-miou-drop {max_drop:g}: drops {drop:.2f} pp "
@@ -320,6 +323,7 @@ def _failures(
                 ),
                 "rel": (drop - max_drop) / max(abs(max_drop), DROP_SCALE_PP),
                 "value": drop,
+                "phrase": f"drops {drop:.2f} pp ({drop - max_drop:.2f} pp over)",
             }
     return out
 
@@ -462,17 +466,18 @@ def _closest(
     relax = []
     for name, f in failed.items():
         if name == "min_fps":
-            relax.append(f"--min-fps to {math.floor(f['value'] * 10) / 10:g}")
+            # round towards admitting it, at the precision shown (ignoring float dust)
+            relax.append(f"--min-fps to {math.floor(f['value'] * 10 + EPS) / 10:g}")
         else:
-            relax.append(f"--max-miou-drop to {math.ceil(f['value'] * 100) / 100:g}")
+            relax.append(f"--max-miou-drop to {math.ceil(f['value'] * 100 - EPS) / 100:g}")
     met = [n for n in ("min_fps", "max_miou_drop") if n not in failed]
     met_text = (
-        f"meets --{met[0].replace('_', '-')} and " if len(met) == 1 and len(failed) == 1 else ""
+        f"meets --{met[0].replace('_', '-')} but " if len(met) == 1 and len(failed) == 1 else ""
     )
     which = " and ".join(f"--{n.replace('_', '-')}" for n in failed)
     text = (
         f"Closest to being met: {which}, by {r['name']}, which {met_text}"
-        + "; ".join(f["text"].split(": ", 1)[1] for f in failed.values())
+        + " and ".join(f["phrase"] for f in failed.values())
         + f"; relaxing {' and '.join(relax)} would admit it."
     )
     return {"name": r["name"], "constraints": list(failed), "text": text}

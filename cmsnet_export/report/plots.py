@@ -326,17 +326,22 @@ def robustness_curves(curves: Mapping[str, Sequence[Mapping[str, Any]]]) -> Figu
     for ax, name in zip(axes, names, strict=True):
         rows = curves[name]
         x = [r["severity_pct"] for r in rows]
-        for who, colour, marker in (
-            ("reference", REFERENCE_COLOUR, "o"),
-            ("artifact", ARTIFACT_COLOUR, "s"),
+        top = 1.0
+        for who, colour, marker, style in (
+            ("reference", REFERENCE_COLOUR, "o", "-"),
+            ("artifact", ARTIFACT_COLOUR, "s", "--"),  # dashed: visible on top of the reference
         ):
+            y = [100 * (r[f"{who}_miou"] or 0.0) for r in rows]
+            top = max(top, *y)
             ax.plot(
                 x,
-                [100 * (r[f"{who}_miou"] or 0.0) for r in rows],
+                y,
                 marker=marker,
+                linestyle=style,
                 color=colour,
                 label="artefact" if who == "artifact" else "reference (PyTorch)",
             )
+        ax.set_ylim(0, top * 1.3)  # from zero, so a fall reads at its true size
         ax.set_xlabel(rows[0].get("severity_label", "severity (%)"))
         ax.set_ylabel("mIoU (%)")
         ax.set_title(name)

@@ -16,5 +16,6 @@ batch_size: 4
 lr: 0.003
 momentum: 0.9
 class_weights: median_frequency
+class_weight_power: 0.25
 val_every: 5
 seed: 0

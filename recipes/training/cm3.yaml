@@ -9,11 +9,12 @@ data:
   sample_frames: 300
   sample_seed: 0
 output: ../../artifacts/checkpoints/cm3.safetensors
-epochs: 40
+epochs: 30
 batch_size: 4
 lr: 0.007
 momentum: 0.9
 class_weights: median_frequency
+class_weight_power: 0.25
 val_every: 5
 seed: 0
-threads: 1                    # leaves a core free; the digest ignores threads, so a run resumes
+threads: 2
