@@ -101,3 +101,21 @@ def test_info_cli_rejects_unknown_arrangement(capsys: pytest.CaptureFixture[str]
         main(["info", "CM42"])
     assert exc.value.code == 2
     assert "unknown arrangement 'CM42'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("backbone", ["resnet50", "vgg16"])
+def test_other_backbones_dilate_the_same_way(backbone: str) -> None:
+    x = torch.randn(1, 3, 64, 96)
+    shapes = {}
+    for os in (8, 16):
+        cfg = ArrangementConfig(backbone=backbone, output_stride=os, input_size=(64, 96))  # type: ignore[arg-type]
+        model = build(cfg).eval()
+        with torch.no_grad():
+            low, features = model.backbone(x)
+            assert model(x).shape == (1, 10, 64, 96)
+        shapes[os] = features.shape[-2:]
+        assert low.shape[-2:] == (8, 12)  # stride-8 features for the shortcut
+    assert shapes[16] == (4, 6) and shapes[8] == (8, 12)
+    shortcut = build(ArrangementConfig(backbone=backbone, shortcut=True, input_size=(64, 96)))  # type: ignore[arg-type]
+    with torch.no_grad():
+        assert shortcut.eval()(x).shape == (1, 10, 64, 96)

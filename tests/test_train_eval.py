@@ -1,0 +1,111 @@
+"""Training (seeded, resumable) and `cmsnet-export eval` on generated frames."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from conftest import REPO, TINY_INPUT
+
+from cmsnet_export.checkpoint import load_checkpoint
+from cmsnet_export.cli import main
+
+
+def _train_yaml(tmp_path: Path, data: Path, epochs: int = 2) -> Path:
+    path = tmp_path / "train.yaml"
+    path.write_text(
+        f"arrangement: CM3\ninput_size: [{TINY_INPUT[0]}, {TINY_INPUT[1]}]\n"
+        f"augment: {{crop: null}}\ndata: {{root: {data}}}\noutput: out/m.safetensors\n"
+        f"epochs: {epochs}\nbatch_size: 4\nval_every: 1\nclass_weights: median_frequency\n"
+    )
+    return path
+
+
+def test_training_resumes_from_the_saved_step(
+    tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = _train_yaml(tmp_path, tiny_data)
+    main(["train", str(config), "--max-steps", "2"])
+    resume = tmp_path / "out" / "m.resume.safetensors"
+    assert resume.exists() and not (tmp_path / "out" / "m.safetensors").exists()
+    main(["train", str(config)])
+    err = capsys.readouterr().err
+    assert "resuming" in err and "at step 2/6" in err
+    ckpt = load_checkpoint(tmp_path / "out" / "m.safetensors")
+    assert not resume.exists()
+    assert ckpt.config.name == "CM3" and ckpt.meta["steps"] == 6 and ckpt.meta["seed"] == 0
+    assert ckpt.meta["data"]["frames"]["split"]["train"] > 0
+    assert set(ckpt.meta["metrics"]["test"]) >= {"miou", "per_class", "per_condition"}
+
+
+def test_changed_config_refuses_stale_resume_state(
+    tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = _train_yaml(tmp_path, tiny_data)
+    main(["train", str(config), "--max-steps", "1"])
+    config.write_text(config.read_text().replace("epochs: 2", "epochs: 3"))
+    with pytest.raises(SystemExit):
+        main(["train", str(config)])
+    assert "different training config" in capsys.readouterr().err
+
+
+def test_train_yaml_typo_is_one_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "t.yaml"
+    path.write_text("arrangement: CM3\nepochz: 3\n")
+    with pytest.raises(SystemExit):
+        main(["train", str(path)])
+    assert f"{path}: epochz: unknown key" in capsys.readouterr().err
+
+
+def test_eval_prints_per_class_and_per_condition(
+    tiny_checkpoint: Path, tiny_data: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    main(["eval", str(tiny_checkpoint), "--data", str(tiny_data), "--split", "test", "--json"])
+    result = json.loads(capsys.readouterr().out)
+    assert result["frames"] >= 1 and result["split"] == "test"
+    assert set(result["per_class"]) >= {"background", "road", "car", "person"}
+    assert "off-road" in result["per_condition"] or "unpaved" in result["per_condition"]
+    assert 0 <= result["miou"] <= 1 and result["data"].startswith("kamino root")
+
+
+def test_eval_of_an_onnx_file_reads_its_input_size(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from conftest import write_recipe
+
+    recipe = write_recipe(
+        tmp_path / "e.yaml",
+        tiny_checkpoint,
+        tiny_data,
+        "  - remove: {softmax: argmax}\n  - export: {}\n",
+    )
+    main([str(recipe), "--out", str(tmp_path / "out")])
+    capsys.readouterr()
+    main(["eval", str(tmp_path / "out" / "e" / "model.onnx"), "--data", str(tiny_data), "--json"])
+    result = json.loads(capsys.readouterr().out)
+    assert result["input_size"] == list(TINY_INPUT)
+
+
+@pytest.mark.skipif(
+    not (REPO / "artifacts/checkpoints/cm3.safetensors").exists(), reason="no shipped checkpoint"
+)
+def test_shipped_cm3_evaluates_on_generated_frames(
+    tiny_data: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    main(
+        [
+            "eval",
+            str(REPO / "artifacts/checkpoints/cm3.safetensors"),
+            "--data",
+            str(tiny_data),
+            "--frames",
+            "2",
+            "--json",
+        ]
+    )
+    result = json.loads(capsys.readouterr().out)
+    assert result["input_size"] == [483, 769] and result["frames"] == 2
+    assert result["per_class"]["road"]["iou"] is not None
