@@ -6,6 +6,7 @@ is measured on identical inputs.
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -25,6 +26,7 @@ class Evaluation:
     overall: Scores
     per_condition: dict[str, Scores]
     frames: int
+    frames_per_condition: dict[str, int] = field(default_factory=dict)
     agreement: float | None = None  # pixel agreement with the first predictor
     predictions: list[np.ndarray] = field(default_factory=list, repr=False)
 
@@ -32,7 +34,10 @@ class Evaluation:
         return {
             **self.overall.to_dict(),
             "frames": self.frames,
-            "per_condition": {k: v.to_dict() for k, v in self.per_condition.items()},
+            "per_condition": {
+                k: {**v.to_dict(), "frames": self.frames_per_condition.get(k, 0)}
+                for k, v in self.per_condition.items()
+            },
         }
 
 
@@ -76,6 +81,7 @@ def evaluate(
                 t: scores(cm, class_names, headline) for t, cm in sorted(by_tag[n].items())
             },
             frames=len(frames),
+            frames_per_condition=dict(Counter(t for f in frames for t in f.tags)),
             agreement=agree[n] / pixels,
             predictions=kept[n],
         )

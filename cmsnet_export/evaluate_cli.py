@@ -75,7 +75,7 @@ def print_evaluation(result: dict[str, Any], console: Console) -> None:
     for col in ("condition", "frames", "mIoU %", "headline mIoU %", "Pacc %"):
         cond.add_column(col)
     for tag, s in result["per_condition"].items():
-        cond.add_row(tag, "", pct(s["miou"]), pct(s["miou_headline"]), pct(s["pacc"]))
+        cond.add_row(tag, str(s["frames"]), pct(s["miou"]), pct(s["miou_headline"]), pct(s["pacc"]))
     console.print(cond)
     console.print(
         f"mIoU {pct(result['miou'])} %, headline mIoU {pct(result['miou_headline'])} %, "

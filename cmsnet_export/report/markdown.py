@@ -76,7 +76,7 @@ def render_markdown(report: dict[str, Any]) -> str:
                 num(acc["per_condition_drop_pp"].get(tag)),
             ]
         )
-    out.append(table(["condition", "", "reference", "artifact", "drop pp"], rows))
+    out.append(table(["condition", "frames", "reference", "artifact", "drop pp"], rows))
     out += ["", "## Accuracy per class (IoU %)", ""]
     rows = [
         [name, pct(r["iou"]), pct(acc["artifact"]["per_class"][name]["iou"]), pct(r["acc"])]
