@@ -27,11 +27,15 @@ def time_interleaved(
     iterations: int,
     warmup: int,
     threads: int,
+    block: int = 10,
 ) -> dict[str, dict[str, Any]]:
-    """Time every runner on its prepared input, alternating their order each iteration.
+    """Time every runner on its prepared input, alternating between them in short blocks.
 
     ``runners`` maps a name to (callable, runtime name); ``inputs`` holds each runner's batch,
-    already in its own layout, so only inference is timed.
+    already in its own layout, so only inference is timed. Alternating run by run would let one
+    runtime's thread pool, still spinning after its last call, steal cores from the other (seen
+    here: ONNX Runtime 45 → 58 ms right after a PyTorch call); blocks of ``block`` runs, each led
+    by one untimed run, keep drift shared while each runtime is timed on a quiet machine.
     """
     from .progress import progress_bar  # rich: keep this module importable without it
 
@@ -42,13 +46,18 @@ def time_interleaved(
             runners[n][0](inputs[n])
     with progress_bar() as bar:
         task = bar.add_task(f"timing batch {batch}", total=iterations, info=", ".join(names))
-        for i in range(iterations):
-            order = names if i % 2 == 0 else names[::-1]
-            for n in order:
-                start = time.perf_counter()
-                runners[n][0](inputs[n])
-                samples[n].append((time.perf_counter() - start) * 1000)
-            bar.advance(task)
+        rounds = 0
+        while len(samples[names[0]]) < iterations:
+            count = min(block, iterations - len(samples[names[0]]))
+            for n in names if rounds % 2 == 0 else names[::-1]:
+                run, x = runners[n][0], inputs[n]
+                run(x)  # untimed: lets the other runtime's threads go quiet
+                for _ in range(count):
+                    start = time.perf_counter()
+                    run(x)
+                    samples[n].append((time.perf_counter() - start) * 1000)
+            rounds += 1
+            bar.advance(task, count)
     return {n: stats(samples[n], batch, runners[n][1], threads) for n in names}
 
 

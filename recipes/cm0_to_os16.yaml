@@ -13,4 +13,4 @@ steps:
   - fuse_bn: {}
   - export: {opset: 17, simplify: true, dynamic_batch: true}
 report:
-  latency: {iterations: 500, iterations_batched: 100, warmup: 20, batches: [1, 4], threads: 2}
+  latency: {iterations: 200, iterations_batched: 50, warmup: 20, batches: [1, 4], threads: 2}

@@ -16,6 +16,6 @@ steps:
       calibration: {frames: 32, split: train, stratify: condition, method: minmax, seed: 0}
       per_channel: true
       target: onnxruntime
-      accuracy: {max_miou_drop: 0.3, max_excluded: 20}
+      accuracy: {max_miou_drop: 0.3, max_condition_drop: 0.6, min_pixel_agreement: 0.995, max_excluded: 20}
 report:
   latency: {iterations: 500, iterations_batched: 100, warmup: 20, batches: [1, 4], threads: 2}

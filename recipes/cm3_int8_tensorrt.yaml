@@ -19,4 +19,4 @@ steps:
       tensorrt_calibration_cache: true
       tensorrt_version: "8.6.1"
 report:
-  latency: {iterations: 500, warmup: 20, batches: [1], threads: 2}
+  latency: {iterations: 200, warmup: 20, batches: [1], threads: 2}

@@ -301,7 +301,7 @@ def test_accuracy_fallback_fails_with_the_numbers(tmp_path: Path, dataset: dict,
             tmp_path, dataset, models["argmax"], accuracy={"max_miou_drop": 0.0, "max_excluded": 3}
         )
     message = str(info.value)
-    assert "mIoU drop is" in message and "budget of 0.0 pp" in message
+    assert "mIoU drop " in message and "> 0.0 pp" in message
     assert "keeping 3 node(s) in float" in message and "max_excluded 3" in message
 
 

@@ -245,9 +245,13 @@ def test_json_schema_lists_every_step() -> None:
         assert f'"{step}"' in schema
 
 
-@pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "recipes").glob("*.yaml")), ids=lambda p: p.stem)
+@pytest.mark.parametrize(
+    "path", sorted((Path(__file__).parents[1] / "recipes").glob("*.yaml")), ids=lambda p: p.stem
+)
 def test_shipped_recipes_validate(path: Path) -> None:
     recipe, digest = load_recipe(path)
     assert recipe.name == path.stem and len(digest) == 64
     assert recipe.model.checkpoint.name in ("cm3.safetensors", "cm0.safetensors")
-    assert [s.name for s in recipe.steps][:2] == ["remove", "fuse_bn"] or recipe.steps[0].name == "output_stride"
+    assert [s.name for s in recipe.steps][:2] == ["remove", "fuse_bn"] or recipe.steps[
+        0
+    ].name == "output_stride"
