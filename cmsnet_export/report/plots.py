@@ -19,19 +19,9 @@ from matplotlib import rc_context
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-#: The 10 CMSNet classes, in label order, and the colour each is drawn in (RGB 0–255).
-CLASS_NAMES: tuple[str, ...] = (
-    "background",
-    "road",
-    "car",
-    "person",
-    "truck",
-    "bus",
-    "cone",
-    "motorcycle",
-    "animal",
-    "bicycle",
-)
+from ..data.labelme import CLASSES as CLASS_NAMES
+
+#: The colour each class (in label order, as in the reader) is drawn in (RGB 0–255).
 PALETTE: np.ndarray = np.array(
     [
         (40, 40, 40),  # background: dark grey, so classes stand out against it
