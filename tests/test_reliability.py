@@ -81,6 +81,26 @@ def test_kill_during_timing_keeps_previous_artefact(
     assert not [p for p in out.iterdir() if p.name.startswith(".slow.tmp")]
 
 
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_kill_during_calibration_publishes_nothing(
+    sig: signal.Signals, tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "out"
+    # entropy calibration runs its threshold search in Python for many seconds, even at 65×97
+    steps = EXACT + "  - quantize: {calibration: {frames: 8, method: entropy}}\n"
+    recipe = write_recipe(tmp_path / "calib.yaml", tiny_checkpoint, tiny_data, steps)
+    proc = _start(recipe, out)
+    _wait_for(proc, "step 4/4: quantize")
+    time.sleep(3)
+    assert proc.poll() is None, "the run ended before it could be killed during calibration"
+    proc.send_signal(sig)
+    proc.wait(timeout=60)
+    assert proc.returncode != 0
+    assert not (out / "calib").exists()
+    if sig == signal.SIGTERM:
+        assert not [p for p in out.iterdir() if p.name.startswith(".calib.tmp")]
+
+
 def test_second_writer_fails_clearly_while_first_runs(
     tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
