@@ -16,8 +16,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
 
 from .data.labelme import CLASSES
 from .errors import CheckpointError
@@ -82,7 +82,7 @@ def _read_tensors(path: Path, allow_pickle: bool) -> tuple[dict[str, torch.Tenso
         if not allow_pickle:
             raise CheckpointError(
                 "legacy PyTorch checkpoints are pickles and can run code; convert it to "
-                "safetensors, or pass --allow-legacy-checkpoint to read it with weights_only=True",
+                "safetensors, or set model.allow_legacy_checkpoint: true to read it with weights_only=True",
                 path,
             )
         try:
@@ -93,11 +93,9 @@ def _read_tensors(path: Path, allow_pickle: bool) -> tuple[dict[str, torch.Tenso
             state = state["state_dict"]
         return dict(state), {}
     try:
-        tensors = load_file(str(path))
-        from safetensors import safe_open
-
-        with safe_open(str(path), "pt") as handle:
+        with safe_open(str(path), "pt") as handle:  # one read: tensors and header together
             header = handle.metadata() or {}
+            tensors = {name: handle.get_tensor(name) for name in handle.keys()}  # noqa: SIM118
     except (SafetensorError, OSError, ValueError) as exc:
         raise CheckpointError(f"not a readable safetensors file ({exc})", path) from None
     return tensors, header

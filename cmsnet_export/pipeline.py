@@ -204,6 +204,7 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
     assert ctx.onnx_path is not None
     artifact = ctx.onnx_path
     torch_model_macs = count_macs(ctx.model, input_size)  # type: ignore[arg-type]
+    reference_layers = layer_table(reference, input_size)  # type: ignore[arg-type]
     onnx_macs = conv_macs(ctx.float_onnx_path or artifact)
     report: dict[str, Any] = {
         "name": recipe.name,
@@ -227,12 +228,12 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
             "checkpoint_sha256": sha256(recipe.model.checkpoint),
             "params": count_params(reference),
             "params_keras": count_params_keras(reference),
-            "macs": count_macs(reference, input_size),  # type: ignore[arg-type]
+            "macs": sum(r.macs for r in reference_layers),
             "macs_artifact_torch": torch_model_macs,
             "macs_artifact_onnx": onnx_macs,
             "layers": [
                 {"name": r.name, "kind": r.kind, "macs": r.macs, "params": r.params}
-                for r in layer_table(reference, input_size)  # type: ignore[arg-type]
+                for r in reference_layers
             ],
             "input_shape": [1, 3, *input_size],
         },

@@ -7,7 +7,6 @@ or 1/OS resolution), so evaluation and agreement checks treat every variant alik
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol
 
@@ -117,10 +116,3 @@ class OrtPredictor:
             # static-shape graphs (what TensorRT prefers) take one frame at a time
             return np.concatenate([self(frames[i : i + 1]) for i in range(len(frames))])
         return to_labels(self.raw(self.prepare(frames)), frames.shape[1:3])
-
-
-def run_batched(
-    predict: Callable[[np.ndarray], np.ndarray], frames: np.ndarray, batch: int = 1
-) -> np.ndarray:
-    """Predict frames in batches (bounded memory for full-resolution softmax outputs)."""
-    return np.concatenate([predict(frames[i : i + batch]) for i in range(0, len(frames), batch)])

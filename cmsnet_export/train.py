@@ -87,9 +87,11 @@ def load_train_config(path: str | Path) -> TrainConfig:
     for key in ("output", "init"):
         value = getattr(config, key)
         if value is not None and not value.is_absolute():
-            updates[key] = base / value  # paths in a training YAML are relative to the file
+            updates[key] = (base / value).resolve()  # relative to the training YAML
     if config.data.root is not None and not config.data.root.is_absolute():
-        updates["data"] = config.data.model_copy(update={"root": base / config.data.root})
+        updates["data"] = config.data.model_copy(
+            update={"root": (base / config.data.root).resolve()}
+        )
     return config.model_copy(update=updates)
 
 
