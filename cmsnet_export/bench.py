@@ -18,7 +18,9 @@ import hashlib
 import json
 import os
 import platform
+import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -27,6 +29,9 @@ from typing import Any
 import numpy as np
 
 RUNTIMES = ("onnxruntime", "openvino")
+#: OpenVINO's CPU plugin runs float ops in bf16 by default on CPUs with AMX/AVX-512 BF16 (as
+#: this one); an artefact is timed and compared as written, in f32 for its float parts.
+OPENVINO_PRECISION = "f32"
 _ORT_DTYPES = {
     "tensor(float)": np.float32,
     "tensor(float16)": np.float16,
@@ -98,6 +103,15 @@ def board_model() -> str | None:
         return None
 
 
+def rss_mb() -> float:
+    """Current resident set size (Linux /proc), in MiB; 0 where /proc is missing."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except OSError:
+        return 0.0
+
+
 def sha256(path: Path) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as f:
@@ -125,6 +139,7 @@ class _Runner:
             import onnxruntime as ort
         except ImportError:
             raise CmsnetError("onnxruntime is not installed (pip install onnxruntime)") from None
+        self.rss_loaded_mb = rss_mb()  # the library itself is not the session's memory
         available = ort.get_available_providers()
         wanted = list(providers or ["CPUExecutionProvider"])
         missing = [p for p in wanted if p not in available]
@@ -161,13 +176,15 @@ class _Runner:
                 "OpenVINO is not installed (pip install openvino, or the package's "
                 "[openvino] extra)"
             ) from None
+        self.rss_loaded_mb = rss_mb()
         device = providers[0] if providers else "CPU"
         core = ov.Core()
         try:
             model = core.read_model(str(path))
-            compiled = core.compile_model(
-                model, device, {"INFERENCE_NUM_THREADS": threads} if device == "CPU" else {}
-            )
+            options: dict[str, Any] = {"INFERENCE_PRECISION_HINT": OPENVINO_PRECISION}
+            if device == "CPU":
+                options["INFERENCE_NUM_THREADS"] = threads
+            compiled = core.compile_model(model, device, options)
         except Exception as exc:  # OpenVINO raises RuntimeError subclasses for bad graphs
             raise CmsnetError(f"OpenVINO cannot compile the model: {exc}", path) from None
         port = compiled.inputs[0]
@@ -176,7 +193,7 @@ class _Runner:
         self.shape = [d.get_length() if d.is_static else None for d in pshape]
         self.dtype = np.dtype(port.get_element_type().to_dtype())
         self.providers = [device]
-        self.runtime = f"openvino {ov.get_version().split('-')[0]} {device}"
+        self.runtime = f"openvino {ov.get_version().split('-')[0]} {device} ({OPENVINO_PRECISION})"
         request = compiled.create_infer_request()
         self.run = lambda x: request.infer({0: x})
 
@@ -200,6 +217,18 @@ def random_input(
         info = np.iinfo(dtype)
         return rng.integers(max(info.min, 0), min(info.max, 255) + 1, full, dtype=dtype)
     return rng.uniform(-1.0, 1.0, full).astype(dtype)
+
+
+def time_runs(run: Callable[[Any], object], x: Any, iterations: int, warmup: int) -> list[float]:
+    """Milliseconds of ``iterations`` calls of ``run(x)``, after ``warmup`` untimed ones."""
+    for _ in range(warmup):
+        run(x)
+    samples = []
+    for _ in range(iterations):
+        start = time.perf_counter()
+        run(x)
+        samples.append((time.perf_counter() - start) * 1000)
+    return samples
 
 
 def bench(
@@ -226,6 +255,10 @@ def bench(
     if not batches or any(b < 1 for b in batches):
         raise CmsnetError(f"batch sizes must be ≥ 1, got {list(batches)}")
     runner = _Runner(path, runtime, providers, threads)
+    first = int(runner.shape[0]) if runner.batch_is_static() else 1
+    runner.run(random_input(runner.shape, runner.dtype, first, seed))
+    # what the session holds once loaded and warmed on one frame: weights, arena, kernels
+    runtime_mb = round(rss_mb() - runner.rss_loaded_mb, 1)
     latency: dict[str, dict[str, Any]] = {}
     skipped: dict[str, str] = {}
     for batch in sorted(set(batches)):
@@ -236,13 +269,7 @@ def bench(
             )
             continue
         x = random_input(runner.shape, runner.dtype, batch, seed)
-        for _ in range(warmup):
-            runner.run(x)
-        samples = []
-        for _ in range(iterations):
-            start = time.perf_counter()
-            runner.run(x)
-            samples.append((time.perf_counter() - start) * 1000)
+        samples = time_runs(runner.run, x, iterations, warmup)
         latency[str(batch)] = stats(samples, batch, runner.runtime, threads)
     return {
         "kind": "cmsnet-bench",
@@ -272,8 +299,32 @@ def bench(
         },
         "latency": latency,
         "skipped": skipped,
+        "memory": {"runtime_mb": runtime_mb},
         "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
     }
+
+
+def fresh_process_memory_mb(
+    path: str | Path,
+    providers: Sequence[str] | None = None,
+    threads: int = 2,
+    runtime: str = "onnxruntime",
+) -> float | None:
+    """``bench``'s ``runtime_mb`` for ``path``, measured in a new process (None if that fails).
+
+    In a long-lived process a new session reuses memory that earlier work freed, so its RSS
+    delta says little (a recipe run read 0.0 MB for CM3 INT8 that way).
+    """
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "bench.json"
+        command = [sys.executable, str(Path(__file__).resolve()), str(path), "--runtime", runtime]
+        command += ["--iterations", "1", "--warmup", "0", "--batches", "1"]
+        command += ["--threads", str(threads), "--out", str(out)]
+        if providers:
+            command += ["--providers", ",".join(providers)]
+        if subprocess.run(command, capture_output=True, text=True).returncode or not out.exists():
+            return None
+        return float(json.loads(out.read_text())["memory"]["runtime_mb"])
 
 
 def default_output(result: dict[str, Any]) -> Path:

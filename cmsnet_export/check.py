@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from .bench import sha256
+from .bench import OPENVINO_PRECISION, sha256
 from .data.kamino import load_frames, normalise_batch
 from .data.labelme import CLASSES
 from .data.sample import resolve_data
@@ -41,18 +41,21 @@ _ORT_PROVIDERS = {
 
 
 class OpenVinoPredictor:
-    """An ONNX file compiled by OpenVINO; the same interface as :class:`OrtPredictor`."""
+    """An ONNX file compiled by OpenVINO; the same interface as :class:`OrtPredictor`.
+
+    Float parts run in f32 (:data:`OPENVINO_PRECISION`): OpenVINO's CPU default here would be
+    bf16, which is not the artefact being checked.
+    """
 
     def __init__(self, path: str | Path, threads: int = 2, device: str = "CPU") -> None:
         import openvino as ov
 
         core = ov.Core()
+        options: dict[str, Any] = {"INFERENCE_PRECISION_HINT": OPENVINO_PRECISION}
+        if device == "CPU":
+            options["INFERENCE_NUM_THREADS"] = threads
         try:
-            compiled = core.compile_model(
-                core.read_model(str(path)),
-                device,
-                {"INFERENCE_NUM_THREADS": threads} if device == "CPU" else {},
-            )
+            compiled = core.compile_model(core.read_model(str(path)), device, options)
         except Exception as exc:  # OpenVINO raises RuntimeError subclasses for graphs it rejects
             raise CmsnetError(f"OpenVINO cannot compile the model: {exc}", path) from None
         self.name = f"openvino-{device.lower()}"
@@ -113,7 +116,7 @@ def make_predictor(name: str, path: Path, threads: int) -> Any:
 
 def runtime_description(name: str, predictor: Any) -> str:
     if isinstance(predictor, OpenVinoPredictor):
-        return f"openvino {predictor.version} CPU"
+        return f"openvino {predictor.version} CPU ({OPENVINO_PRECISION})"
     import onnxruntime as ort
 
     return f"onnxruntime {ort.__version__} " + ",".join(predictor.session.get_providers())

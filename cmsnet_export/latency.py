@@ -7,7 +7,7 @@ the report calls speedup.
 
 from __future__ import annotations
 
-import os
+import ctypes
 import resource
 import time
 from collections.abc import Callable, Mapping
@@ -18,6 +18,27 @@ import numpy as np
 from .bench import stats
 
 Runner = Callable[[np.ndarray], object]
+
+
+def keep_heap_mapped(threshold: int = 1 << 30) -> bool:
+    """Stop glibc from handing large freed blocks back to the kernel between runs.
+
+    PyTorch's eager CPU path mallocs every activation. With glibc's defaults, blocks over the
+    mmap threshold (dynamic, at most 32 MiB) get a fresh mmap and the heap top is trimmed after
+    each run, so the next run page-faults its activations back in: CM3 at 483×769 took 190–260 ms
+    per run that way here, ~100 ms without, and which of the two a run sees depended on the
+    process's heap history (103–121 ms inside a recipe run after evaluation). Raising both
+    thresholds times the reference at its best, reproducibly: the speedup is a conservative one.
+    ONNX Runtime allocates from its own arena and is unaffected. Returns whether glibc took it.
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc: nothing to tune
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    return bool(libc.mallopt(m_mmap_threshold, threshold)) and bool(
+        libc.mallopt(m_trim_threshold, 2 * threshold)
+    )
 
 
 def time_interleaved(
@@ -39,6 +60,7 @@ def time_interleaved(
     """
     from .progress import progress_bar  # rich: keep this module importable without it
 
+    keep_heap_mapped()
     names = list(runners)
     samples: dict[str, list[float]] = {n: [] for n in names}
     for _ in range(warmup):
@@ -59,15 +81,6 @@ def time_interleaved(
             rounds += 1
             bar.advance(task, count)
     return {n: stats(samples[n], batch, runners[n][1], threads) for n in names}
-
-
-def rss_mb() -> float:
-    """Current resident set size (Linux /proc), in MiB."""
-    try:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-    except OSError:
-        return 0.0
 
 
 def peak_rss_mb() -> float:

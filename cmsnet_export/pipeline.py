@@ -22,13 +22,13 @@ from typing import Any
 
 import numpy as np
 
-from .bench import cpu_name, sha256
+from .bench import cpu_name, fresh_process_memory_mb, sha256
 from .checkpoint import load_checkpoint
 from .data.kamino import Frame, load_frames
 from .data.sample import builtin_sample, resolve_data
 from .errors import CmsnetError
 from .evaluate import evaluate
-from .latency import peak_rss_mb, rss_mb, time_interleaved
+from .latency import peak_rss_mb, time_interleaved
 from .metrics import ConfusionMatrix, scores
 from .models import arrangement, count_macs, count_params, count_params_keras, layer_table
 from .onnx_graph import conv_macs, io_description
@@ -243,7 +243,6 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
     # --- accuracy: the unmodified PyTorch model vs the artefact in ONNX Runtime, same frames
     lat = recipe.report.latency
     ref_predictor = TorchPredictor(reference, name="pytorch", threads=lat.threads)
-    rss_before = rss_mb()
     art_predictor = OrtPredictor(artifact, threads=lat.threads, providers=lat.providers)
     graph_io = io_description(__import__("onnx").load(str(artifact), load_external_data=False))
     report["model"]["outputs"] = graph_io["outputs"]
@@ -304,7 +303,10 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
     report["speedup"] = (
         report["latency"]["reference"]["1"]["mean_ms"] / b1["mean_ms"] if b1 else None
     )
-    report["memory"] = {"runtime_mb": round(rss_mb() - rss_before, 1), "peak_rss_mb": 0.0}
+    report["memory"] = {
+        "runtime_mb": fresh_process_memory_mb(artifact, lat.providers, lat.threads),
+        "peak_rss_mb": 0.0,
+    }
     # --- files: keep the artefact, the FP32 export and what steps registered; drop intermediates
     keep = {artifact.name, *(p.name for p in ctx.extra_files.values())}
     if ctx.float_onnx_path is not None:

@@ -1,6 +1,7 @@
 # CM0 in INT8 (QDQ, per-channel weights) for ONNX Runtime on the CPU, calibrated on Kamino frames.
 # Exact removals and BN fusion first; the accuracy budget keeps the most sensitive tensors in
-# float if the quantized model loses more than 0.3 pp mIoU (or 0.6 pp on any one condition).
+# float if the quantized model loses more than 0.3 pp mIoU (0.6 pp on any one condition) or labels
+# fewer than 99.5 % of pixels as the float model does.
 name: cm0_int8
 model:
   checkpoint: ../artifacts/checkpoints/cm0.safetensors
@@ -16,6 +17,6 @@ steps:
       calibration: {frames: 32, split: train, stratify: condition, method: minmax, seed: 0}
       per_channel: true
       target: onnxruntime
-      accuracy: {max_miou_drop: 0.3, max_condition_drop: 0.6, max_excluded: 20}
+      accuracy: {max_miou_drop: 0.3, max_condition_drop: 0.6, min_pixel_agreement: 0.995, max_excluded: 24}
 report:
   latency: {iterations: 500, iterations_batched: 50, warmup: 20, batches: [1, 4], threads: 2}

@@ -66,6 +66,7 @@ def test_check_runtimes_agree(artefact: Path, tiny_data: Path) -> None:
         ov = runtimes["openvino-cpu"]
         assert ov["agreement"] >= 0.995, ov
         assert ov["runtime"].startswith("openvino ") and ov["latency"]["mean_ms"] > 0
+        assert ov["runtime"].endswith("(f32)")  # the artefact as written, not OpenVINO's bf16
     else:
         assert "openvino-cpu" in result["unavailable"]
 
@@ -128,6 +129,7 @@ def test_bench_json_fields(
     assert "4" not in result["latency"] and "static batch of 1" in result["skipped"]["4"]
     assert "batch 4: not timed: the graph has a static batch of 1" in capsys.readouterr().err
     assert result["date"] and result["threads"] == 1
+    assert result["memory"]["runtime_mb"] > 0  # session loaded and warmed, library excluded
     # a dynamic-batch uint8 NHWC graph is timed at every batch, on camera-like bytes
     dyn = bench(dynamic_uint8_graph(tmp_path / "dyn.onnx"), iterations=2, warmup=0, threads=1)
     assert set(dyn["latency"]) == {"1", "4"} and not dyn["skipped"]
@@ -153,10 +155,36 @@ def test_bench_runs_without_the_package(artefact: Path, tmp_path: Path) -> None:
     assert json.loads((tmp_path / "x.json").read_text())["latency"]["1"]["iterations"] == 2
 
 
+def test_timing_harness_keeps_the_heap_mapped() -> None:
+    """After ``keep_heap_mapped`` a freed 64 MiB block comes back without page faults (what makes
+    PyTorch's reference time reproducible); with glibc's defaults every reuse faults it in."""
+    code = (
+        "import resource, sys, numpy as np\n"
+        "from cmsnet_export.latency import keep_heap_mapped\n"
+        "if sys.argv[1] == 'mapped': assert keep_heap_mapped()\n"
+        "faults = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+        "a = np.ones(64 << 20, np.uint8); del a\n"
+        "before = faults()\n"
+        "for _ in range(3): a = np.ones(64 << 20, np.uint8); del a\n"
+        "print(faults() - before)\n"
+    )
+    faults = {
+        mode: int(
+            subprocess.run(
+                [sys.executable, "-c", code, mode], check=True, capture_output=True, text=True
+            ).stdout.split()[-1]
+        )
+        for mode in ("default", "mapped")
+    }
+    assert faults["default"] >= 30, faults  # ≥ 1 fault per 2 MiB huge page, per reuse
+    assert faults["mapped"] * 10 < faults["default"], faults
+
+
 @pytest.mark.skipif(not HAS_OPENVINO, reason="openvino is not installed (the [openvino] extra)")
 def test_bench_openvino(artefact: Path) -> None:
     result = bench(artefact, runtime="openvino", iterations=2, warmup=1, threads=1)
     assert result["runtime"].startswith("openvino ") and result["device"]["providers"] == ["CPU"]
+    assert result["runtime"].endswith("(f32)")
     assert result["latency"]["1"]["iterations"] == 2 and "4" in result["skipped"]
 
 

@@ -234,6 +234,15 @@ def test_onnxruntime_preset_shrinks_the_file(tmp_path: Path, dataset: dict, mode
     )[0]
     assert labels.shape == (1, *SIZE)
     assert ctx.notes and "onnxruntime preset" in ctx.notes[0]
+    # the preset keeps the RGB stem in float (faster in onnxruntime here), and says so
+    stem = [e for e in checks["excluded"] if e["reason"].startswith("float_stem")]
+    assert [e["node"] for e in stem] == ["/backbone/stem/stem.0/Conv"]
+    producers = {o: n for n in graph.graph.node for o in n.output}
+    stem_node = next(n for n in graph.graph.node if n.name == stem[0]["node"])
+    assert stem_node.op_type == "Conv" and stem_node.input[1] in {
+        i.name for i in graph.graph.initializer if i.data_type == onnx.TensorProto.FLOAT
+    }
+    assert producers.get(stem_node.input[0]) is None  # reads the float image directly
 
 
 def test_tensorrt_preset_symmetric_and_calibration_cache(
@@ -248,6 +257,7 @@ def test_tensorrt_preset_symmetric_and_calibration_cache(
         calibration={"frames": 4, "method": "percentile", "percentile": 99.99},
     )
     assert result.checks["calibration"]["method"] == "percentile"
+    assert not any(e["reason"].startswith("float_stem") for e in result.checks["excluded"])
     graph = onnx.load(str(ctx.onnx_path))
     inits = {i.name: numpy_helper.to_array(i) for i in graph.graph.initializer}
     qdq = [n for n in graph.graph.node if n.op_type in ("QuantizeLinear", "DequantizeLinear")]

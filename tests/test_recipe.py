@@ -59,6 +59,9 @@ def test_fp32_recipe_writes_artefact_and_report(
     ):
         assert key in report
     assert "mIoU drop" in (folder / "report.md").read_text()
+    # the session's own memory (fresh process) and the whole run's peak, both measured
+    memory = report["memory"]
+    assert 0 < memory["runtime_mb"] < memory["peak_rss_mb"]
 
 
 def test_deployment_io_uint8_in_uint8_labels_low_res(

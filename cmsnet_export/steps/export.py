@@ -68,7 +68,8 @@ def apply(config: ExportConfig, ctx: StepContext) -> StepResult:
     output_name = {"softmax": "probabilities", "logits": "logits", "argmax": "labels"}[output_kind]
     path = ctx.workdir / "model.onnx"
     dynamic = {"image": {0: "batch"}, output_name: {0: "batch"}} if config.dynamic_batch else None
-    with warnings.catch_warnings():
+    # no_grad: tracing with autograd on held every activation (1.05 GB vs 0.44 GB peak for CM3)
+    with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
         torch.onnx.export(
             wrapper,

@@ -52,14 +52,14 @@ def apply(config: FuseBnConfig, ctx: StepContext) -> StepResult:
     model = ctx.model.eval()
     frames = ctx.data.split("train")[: config.check_frames] if config.check_frames else []
     images = normalise_batch(ctx.load(frames)[1]) if frames else None
-    before = model.logits(torch.from_numpy(images)) if images is not None else None
+    # no autograd: with it, four full-resolution frames kept every activation alive (3 GB here)
     with torch.no_grad():
+        before = model.logits(torch.from_numpy(images)) if images is not None else None
         fused = fuse_model(model)
+        after = model.logits(torch.from_numpy(images)) if images is not None else None
     remaining = sum(isinstance(m, nn.BatchNorm2d) for m in model.modules())
     checks: dict[str, object] = {"fused": fused, "batchnorm_left": remaining}
-    if images is not None and before is not None:
-        with torch.inference_mode():
-            after = model.logits(torch.from_numpy(images))
-        checks["max_abs_logit_delta"] = float((after - before.detach()).abs().max())
+    if before is not None and after is not None:
+        checks["max_abs_logit_delta"] = float((after - before).abs().max())
         checks["frames"] = len(frames)
     return StepResult(summary=f"fused {fused} conv+BN pairs", checks=checks)

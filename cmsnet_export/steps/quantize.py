@@ -107,6 +107,12 @@ class QuantizeConfig(StepConfig):
     exclude: list[str] = Field(
         default_factory=list, description="node names or fnmatch patterns kept in float"
     )
+    float_stem: bool | None = Field(
+        None,
+        description="keep convs reading ≤ 4 channels (the stem on the RGB image) in float. None: "
+        "the target's default: yes for onnxruntime (its int8 kernel on 3 input channels took "
+        "3.1 ms vs 1.6 ms float for CM3's stem on this CPU), no for tensorrt/openvino",
+    )
     target: Literal["onnxruntime", "tensorrt", "openvino"] = "onnxruntime"
     accuracy: AccuracyConfig | None = None
     equalize: bool = Field(False, description="cross-layer equalization before calibration")
@@ -145,6 +151,7 @@ class Settings:
     activation_symmetric: bool
     weight_symmetric: bool
     extra_options: dict[str, Any] = field(default_factory=dict)
+    float_stem: bool = False
 
 
 def settings_for(config: QuantizeConfig, opset: int) -> Settings:
@@ -171,6 +178,7 @@ def settings_for(config: QuantizeConfig, opset: int) -> Settings:
                 "QuantizeBias": False,
                 "QDQOpTypePerChannelSupportToAxis": {"Conv": 0, "ConvTranspose": 1},
             },
+            float_stem=bool(config.float_stem),
         )
     act_sym = (
         bool(config.activation_symmetric) if config.activation_symmetric is not None else False
@@ -183,6 +191,9 @@ def settings_for(config: QuantizeConfig, opset: int) -> Settings:
         activation_symmetric=act_sym,
         weight_symmetric=weight_sym,
         extra_options={"ActivationSymmetric": act_sym, "WeightSymmetric": weight_sym},
+        float_stem=(
+            config.float_stem if config.float_stem is not None else config.target == "onnxruntime"
+        ),
     )
 
 
@@ -343,6 +354,21 @@ def qdq_summary(model: onnx.ModelProto) -> dict[str, Any]:
             "zero_points_all_zero": bool(all(z == 0 for z in g["zero_points"])),
         }
     return out
+
+
+def stem_convs(model: onnx.ModelProto, max_channels: int = 4) -> list[str]:
+    """Convs that read at most ``max_channels`` channels: the stem on the RGB image."""
+    inits = _inits(model)
+    return [
+        n.name
+        for n in model.graph.node
+        if n.op_type == "Conv"
+        and len(n.input) > 1
+        and n.input[1] in inits
+        and len(inits[n.input[1]].dims) == 4
+        and inits[n.input[1]].dims[1] <= max_channels
+        and all(a.name != "group" or a.i == 1 for a in n.attribute)
+    ]
 
 
 def _matches(patterns: list[str], names: list[str]) -> tuple[list[str], list[str]]:
@@ -727,6 +753,8 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
             f"quantize.exclude: {', '.join(map(repr, unused))} match(es) no node of the graph "
             f"(node names look like {node_names[0]!r})"
         )
+    stem = [n for n in stem_convs(model) if n not in user_excluded] if settings.float_stem else []
+    user_excluded += stem
     quantized_nodes = [
         n
         for n in model.graph.node
@@ -774,24 +802,31 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
         checks["accuracy"] = accuracy
         excluded += [a["node"] for a in auto]
 
-    checks["excluded"] = [
-        {
-            "pattern": p,
-            "nodes": _matches([p], node_names)[0],
-            "reason": "listed in quantize.exclude",
-        }
-        for p in config.exclude
-    ] + [
-        {
-            "node": a["node"],
-            "op": a["op"],
-            "reason": a["reason"],
-            "sqnr_db": _r(a.get("sqnr_db")),
-            "worst_tensor": a.get("worst"),
-            **({"drop_pp_alone": _r(a["drop_pp_alone"])} if "drop_pp_alone" in a else {}),
-        }
-        for a in auto
-    ]
+    checks["excluded"] = (
+        [
+            {
+                "pattern": p,
+                "nodes": _matches([p], node_names)[0],
+                "reason": "listed in quantize.exclude",
+            }
+            for p in config.exclude
+        ]
+        + [
+            {"node": n, "op": "Conv", "reason": f"float_stem ({config.target} preset)"}
+            for n in stem
+        ]
+        + [
+            {
+                "node": a["node"],
+                "op": a["op"],
+                "reason": a["reason"],
+                "sqnr_db": _r(a.get("sqnr_db")),
+                "worst_tensor": a.get("worst"),
+                **({"drop_pp_alone": _r(a["drop_pp_alone"])} if "drop_pp_alone" in a else {}),
+            }
+            for a in auto
+        ]
+    )
     int8_model = onnx.load(str(out))
     _drop_unused_opsets(int8_model)
     onnx.save(int8_model, str(out))

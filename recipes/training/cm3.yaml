@@ -9,7 +9,7 @@ data:
   sample_frames: 300
   sample_seed: 0
 output: ../../artifacts/checkpoints/cm3.safetensors
-epochs: 30
+epochs: 80
 batch_size: 4
 lr: 0.007
 momentum: 0.9
