@@ -23,6 +23,7 @@ from pathlib import Path
 from onnxruntime.quantization import QuantFormat, quantize_static
 
 from cmsnet_export.cli import quiet_onnxruntime
+from cmsnet_export.errors import RecipeError
 from cmsnet_export.evaluate import evaluate
 from cmsnet_export.latency import time_interleaved
 from cmsnet_export.pipeline import build_context
@@ -54,7 +55,7 @@ def main() -> None:
     def export(name: str, remove_cfg: object) -> Path:
         ctx = copy.copy(base)
         ctx.model = copy.deepcopy(base.reference)
-        ctx.workdir = work / name
+        ctx.workdir = work / name.replace(" ", "_")
         ctx.workdir.mkdir()
         STEPS["remove"].apply(remove_cfg, ctx)
         STEPS["fuse_bn"].apply(steps["fuse_bn"], ctx)
@@ -77,24 +78,31 @@ def main() -> None:
         )
         return out
 
-    def ours(name: str, **change: object) -> Path:
+    failed: dict[str, str] = {}  # variant → why its accuracy budget could not be met
+
+    def ours(name: str, **change: object) -> Path | None:
         ctx = copy.copy(base)
-        ctx.workdir = work / name
+        ctx.workdir = work / name.replace(" ", "_")
         ctx.workdir.mkdir()
         ctx.onnx_path = ctx.float_onnx_path = fp32
         ctx.notes = []
-        STEPS["quantize"].apply(quant_cfg.model_copy(update=change), ctx)
+        try:
+            STEPS["quantize"].apply(quant_cfg.model_copy(update=change), ctx)
+        except RecipeError as exc:
+            failed[name] = str(exc).split(" (measured")[0]
+            return None
         assert ctx.onnx_path is not None
         return ctx.onnx_path
 
-    variants = {
+    built = {
         "fp32 (argmax)": fp32,
         "naive int8 (softmax kept, quantize_static defaults)": plain(naive_fp32, "naive"),
         "plain int8 (our export, quantize_static defaults)": plain(fp32, "plain"),
         "ours": ours("ours"),
-        "ours + equalize": ours("cle", equalize=True),
-        "ours + bias_correction": ours("bc", bias_correction=True),
+        "ours + equalize": ours("ours + equalize", equalize=True),
+        "ours + bias_correction": ours("ours + bias_correction", bias_correction=True),
     }
+    variants = {name: path for name, path in built.items() if path is not None}
     predictors = {"reference": TorchPredictor(base.reference, threads=args.threads)}
     predictors |= {
         name: OrtPredictor(path, threads=args.threads) for name, path in variants.items()
@@ -133,6 +141,8 @@ def main() -> None:
             f"{100 * (ev.agreement or 0):.2f} | {timed[name]['mean_ms']:.1f} | "
             f"{timed['reference']['mean_ms'] / timed[name]['mean_ms']:.2f} |"
         )
+    for name, why in failed.items():
+        print(f"| {name} | budget not met: {why} | | | | | | |")
 
 
 if __name__ == "__main__":

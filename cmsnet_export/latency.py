@@ -25,10 +25,11 @@ def keep_heap_mapped(threshold: int = 1 << 30) -> bool:
 
     PyTorch's eager CPU path mallocs every activation. With glibc's defaults, blocks over the
     mmap threshold (dynamic, at most 32 MiB) get a fresh mmap and the heap top is trimmed after
-    each run, so the next run page-faults its activations back in: CM3 at 483×769 took 190–260 ms
-    per run that way here, ~100 ms without, and which of the two a run sees depended on the
-    process's heap history (103–121 ms inside a recipe run after evaluation). Raising both
-    thresholds times the reference at its best, reproducibly: the speedup is a conservative one.
+    each run, so the next run page-faults its activations back in: CM3 at 483×769 took 181 ms
+    per run that way here against 112 ms without (benchmarks/reference_heap.py), and which of the
+    two a recipe run saw depended on the process's heap history (103–121 ms after evaluation).
+    Raising both thresholds times the reference at its best, reproducibly: the speedup is a
+    conservative one.
     ONNX Runtime allocates from its own arena and is unaffected. Returns whether glibc took it.
     """
     try:
