@@ -120,7 +120,7 @@ def sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-class _Runner:
+class LoadedModel:
     """One loaded model: its input description and a callable that runs a batch."""
 
     def __init__(
@@ -254,7 +254,7 @@ def bench(
         raise CmsnetError("iterations must be ≥ 1 and warmup ≥ 0")
     if not batches or any(b < 1 for b in batches):
         raise CmsnetError(f"batch sizes must be ≥ 1, got {list(batches)}")
-    runner = _Runner(path, runtime, providers, threads)
+    runner = LoadedModel(path, runtime, providers, threads)
     first = int(runner.shape[0]) if runner.batch_is_static() else 1
     runner.run(random_input(runner.shape, runner.dtype, first, seed))
     # what the session holds once loaded and warmed on one frame: weights, arena, kernels

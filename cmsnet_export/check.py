@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from .bench import OPENVINO_PRECISION, sha256
+from .bench import LoadedModel, sha256
 from .data.kamino import load_frames, normalise_batch
 from .data.labelme import CLASSES
 from .data.sample import resolve_data
@@ -43,35 +43,25 @@ _ORT_PROVIDERS = {
 class OpenVinoPredictor:
     """An ONNX file compiled by OpenVINO; the same interface as :class:`OrtPredictor`.
 
-    Float parts run in f32 (:data:`OPENVINO_PRECISION`): OpenVINO's CPU default here would be
+    Loaded by ``bench``'s :class:`LoadedModel`, the one place that sets OpenVINO's options: float
+    parts run in f32 (``bench.OPENVINO_PRECISION``), since OpenVINO's CPU default here would be
     bf16, which is not the artefact being checked.
     """
 
     def __init__(self, path: str | Path, threads: int = 2, device: str = "CPU") -> None:
-        import openvino as ov
-
-        core = ov.Core()
-        options: dict[str, Any] = {"INFERENCE_PRECISION_HINT": OPENVINO_PRECISION}
-        if device == "CPU":
-            options["INFERENCE_NUM_THREADS"] = threads
-        try:
-            compiled = core.compile_model(core.read_model(str(path)), device, options)
-        except Exception as exc:  # OpenVINO raises RuntimeError subclasses for graphs it rejects
-            raise CmsnetError(f"OpenVINO cannot compile the model: {exc}", path) from None
+        self._model = LoadedModel(Path(path), "openvino", [device], threads)
         self.name = f"openvino-{device.lower()}"
-        self.version = ov.get_version().split("-")[0]
-        port = compiled.inputs[0]
-        self.uint8_input = port.get_element_type() == ov.Type.u8
-        first = port.get_partial_shape()[0]
-        self.batch_dim: int | str = first.get_length() if first.is_static else "batch"
-        self._request = compiled.create_infer_request()
+        self.runtime = self._model.runtime
+        self.uint8_input = self._model.dtype == np.uint8
+        first = self._model.shape[0]
+        self.batch_dim: int | str = first if isinstance(first, int) else "batch"
 
     def prepare(self, frames: np.ndarray) -> np.ndarray:
         return np.ascontiguousarray(frames) if self.uint8_input else normalise_batch(frames)
 
     def raw(self, batch: np.ndarray) -> np.ndarray:
-        result = self._request.infer({0: batch})
-        return np.asarray(next(iter(result.values())))
+        result = self._model.run(batch)  # OpenVINO's result map: the first output is the labels
+        return np.asarray(next(iter(result.values())))  # type: ignore[attr-defined]
 
     def __call__(self, frames: np.ndarray) -> np.ndarray:
         if self.batch_dim == 1 and len(frames) > 1:
@@ -116,7 +106,7 @@ def make_predictor(name: str, path: Path, threads: int) -> Any:
 
 def runtime_description(name: str, predictor: Any) -> str:
     if isinstance(predictor, OpenVinoPredictor):
-        return f"openvino {predictor.version} CPU ({OPENVINO_PRECISION})"
+        return str(predictor.runtime)
     import onnxruntime as ort
 
     return f"onnxruntime {ort.__version__} " + ",".join(predictor.session.get_providers())
