@@ -55,7 +55,7 @@ def main() -> None:
     def export(name: str, remove_cfg: object) -> Path:
         ctx = copy.copy(base)
         ctx.model = copy.deepcopy(base.reference)
-        ctx.workdir = work / name.replace(" ", "_")
+        ctx.workdir = work / name
         ctx.workdir.mkdir()
         STEPS["remove"].apply(remove_cfg, ctx)
         STEPS["fuse_bn"].apply(steps["fuse_bn"], ctx)
