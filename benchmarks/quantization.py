@@ -6,8 +6,8 @@ Variants, all from the same checkpoint, calibration frames and eval frames:
   naive          softmax kept in the export, `quantize_static` defaults (QDQ, per-tensor, MinMax)
   plain          our exact removals + BN fusion, then `quantize_static` defaults
   ours           the recipe's own `quantize` step (per-channel, stratified calibration, budget)
-  ours+cle       the same with cross-layer equalization
-  ours+bc        the same with bias correction
+  ours + cle     the same with cross-layer equalization
+  ours, bc ...   the same with the recipe's bias_correction setting flipped
 plus the FP32 export. Accuracy is against the PyTorch FP32 reference; latency is ONNX Runtime,
 all variants timed interleaved in one loop so machine drift hits them alike. Prints a Markdown
 table (the README's comes from here).
@@ -94,13 +94,15 @@ def main() -> None:
         assert ctx.onnx_path is not None
         return ctx.onnx_path
 
+    # the recipe's own bias_correction setting, and the other one
+    toggled = f"ours, bias_correction {'off' if quant_cfg.bias_correction else 'on'}"
     built = {
         "fp32 (argmax)": fp32,
         "naive int8 (softmax kept, quantize_static defaults)": plain(naive_fp32, "naive"),
         "plain int8 (our export, quantize_static defaults)": plain(fp32, "plain"),
         "ours": ours("ours"),
         "ours + equalize": ours("ours + equalize", equalize=True),
-        "ours + bias_correction": ours("ours + bias_correction", bias_correction=True),
+        toggled: ours(toggled, bias_correction=not quant_cfg.bias_correction),
     }
     variants = {name: path for name, path in built.items() if path is not None}
     predictors = {"reference": TorchPredictor(base.reference, threads=args.threads)}

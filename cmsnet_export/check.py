@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from .bench import LoadedModel, sha256
-from .data.kamino import load_frames, normalise_batch
+from .data.kamino import load_frames, normalise_batch, spread
 from .data.labelme import CLASSES
 from .data.sample import resolve_data
 from .errors import CmsnetError
@@ -212,7 +212,7 @@ def check(
             broken[name] = exc.message
     size = size or graph_input_size(predictors[REFERENCE], path)
     data = resolve_data(data_root)
-    kept, images, labels = load_frames(data.split(split)[:frames], size, warn=log)
+    kept, images, labels = load_frames(spread(data.split(split), frames), size, warn=log)
     log(f"checking {len(kept)} frames at {size[0]}×{size[1]} in {', '.join(predictors)}")
     predictions: dict[str, list[np.ndarray]] = {n: [] for n in predictors}
     raws: dict[str, list[np.ndarray]] = {n: [] for n in predictors}

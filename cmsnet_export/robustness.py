@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from .data.kamino import load_frames
+from .data.kamino import load_frames, spread
 from .data.sample import resolve_data
 from .errors import CmsnetError
 
@@ -113,7 +113,7 @@ def robustness(
             artifact_onnx,
         )
     data = resolve_data(data_root)
-    kept, images, labels = load_frames(data.split(split)[:frames], size, warn=log)
+    kept, images, labels = load_frames(spread(data.split(split), frames), size, warn=log)
     predictors: dict[str, Predictor] = {"reference": reference, "artifact": artifact}
 
     def score(impaired: np.ndarray, what: str) -> dict[str, Any]:

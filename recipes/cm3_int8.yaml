@@ -13,9 +13,11 @@ steps:
   - fuse_bn: {}
   - export: {opset: 17, simplify: true, dynamic_batch: true}
   - quantize:
-      calibration: {frames: 32, split: train, stratify: condition, method: minmax, seed: 0}
+      # percentile 99.99 (not minmax): measured, ONNX Runtime and OpenVINO then agree on 99.55 % of pixels
+      # (`check`, 8 frames) instead of 99.41 %, at the same speed (README, Runtimes compared)
+      calibration: {frames: 32, split: train, stratify: condition, method: percentile, percentile: 99.99, seed: 0}
       per_channel: true
-      bias_correction: true   # measured: fewer nodes kept in float for the same budget (benchmarks/quantization.py)
+      bias_correction: true   # measured: with percentile calibration, same budget and speed either way (benchmarks/quantization.py)
       target: onnxruntime
       accuracy: {max_miou_drop: 0.3, max_condition_drop: 0.6, min_pixel_agreement: 0.995, max_excluded: 20}
 report:

@@ -21,6 +21,7 @@ from onnx import TensorProto, helper
 from cmsnet_export.bench import bench, random_input
 from cmsnet_export.check import REFERENCE, agreement_report, check
 from cmsnet_export.cli import main
+from cmsnet_export.data import resolve_data
 from cmsnet_export.errors import CmsnetError
 from cmsnet_export.robustness import fog, noise, robustness
 
@@ -62,6 +63,8 @@ def test_check_runtimes_agree(artefact: Path, tiny_data: Path) -> None:
     assert runtimes[REFERENCE]["latency"]["iterations"] == 2
     assert runtimes[REFERENCE]["runtime"].startswith("onnxruntime ")
     assert len(result["frames"]) == 2 and result["input_size"] == [65, 97]
+    test = [f.rel for f in resolve_data(tiny_data).split("test")]
+    assert result["frames"] == [test[0], test[-1]]  # spread over the split, not its first scene
     if HAS_OPENVINO:
         ov = runtimes["openvino-cpu"]
         assert ov["agreement"] >= 0.995, ov

@@ -32,6 +32,8 @@ from cmsnet_export.data import (
     render_label,
     resolve_data,
     scan_kamino,
+    sequence_of,
+    spread,
     write_labelme,
 )
 from cmsnet_export.errors import DataError
@@ -397,6 +399,15 @@ def test_seeded_split_is_by_sequence_and_deterministic(tmp_path: Path) -> None:
     assert {f.terrain for f in a.frames} == {"off-road"}
     seeds = {tuple(f.split for f in scan_kamino(tmp_path, seed=s).frames) for s in range(6)}
     assert len(seeds) > 1
+
+
+def test_spread_picks_frames_across_the_split(tmp_path: Path) -> None:
+    empty_tree(tmp_path, sequences=6)
+    frames = scan_kamino(tmp_path).frames
+    picked = spread(frames, 3)
+    assert picked == [frames[0], frames[round((len(frames) - 1) / 2)], frames[-1]]
+    assert len({sequence_of(Path(f.rel).name) for f in picked}) == 3  # three scenes, not one
+    assert spread(frames, len(frames) + 5) == frames
 
 
 def test_split_lists_and_empty_split(tmp_path: Path) -> None:

@@ -18,6 +18,7 @@ import onnxruntime as ort
 import pytest
 import torch
 from onnx import numpy_helper
+from onnxruntime.quantization import create_calibrator
 from onnxruntime.quantization.shape_inference import quant_pre_process
 from pydantic import ValidationError
 
@@ -27,7 +28,11 @@ from cmsnet_export.models import build
 from cmsnet_export.steps import fp16, quantize
 from cmsnet_export.steps.base import StepContext
 from cmsnet_export.steps.bias_correction import _conv_delta
-from cmsnet_export.steps.calibration import CalibrationConfig, select_calibration_frames
+from cmsnet_export.steps.calibration import (
+    CalibrationConfig,
+    FrameReader,
+    select_calibration_frames,
+)
 from cmsnet_export.steps.equalize import equalize
 
 SIZE = (65, 97)
@@ -245,6 +250,35 @@ def test_onnxruntime_preset_shrinks_the_file(tmp_path: Path, dataset: dict, mode
     assert producers.get(stem_node.input[0]) is None  # reads the float image directly
 
 
+def _ort_graph(path: Path, tmp_path: Path) -> onnx.ModelProto:
+    """The graph ONNX Runtime executes, up to its hardware-specific layout rewrites."""
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED
+    options.optimized_model_filepath = str(tmp_path / "ort_view.onnx")
+    ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    return onnx.load(options.optimized_model_filepath)
+
+
+def test_nodes_kept_in_float_run_in_float_in_onnxruntime(
+    tmp_path: Path, dataset: dict, models
+) -> None:
+    kept = [
+        "/backbone/blocks.5/conv/conv.2/conv.2.0/Conv",  # its input's DQ feeds only it
+        "/backbone/blocks.5/conv/conv.0/conv.0.0/Conv",  # its input's DQ also feeds the residual Add
+    ]
+    ctx, _ = _quantize(tmp_path, dataset, models["logits"], exclude=kept)
+    # left alone, onnxruntime would quantize these nodes' float weights per tensor and fuse them
+    # into QLinearConvs: the excluded nodes must reach the executed graph as float Convs
+    executed = _ort_graph(ctx.onnx_path, tmp_path)
+    float_convs = sorted(n.name for n in executed.graph.node if n.op_type == "Conv")
+    assert float_convs == sorted(["/backbone/stem/stem.0/Conv", *kept])
+    assert any(n.op_type == "QLinearAdd" for n in executed.graph.node)  # neighbours stay int8
+    quantized = [n for n in executed.graph.node if n.op_type == "QLinearConv"]
+    assert len(quantized) == sum(
+        n.op_type == "Conv" for n in onnx.load(str(models["logits"])).graph.node
+    ) - len(float_convs)
+
+
 def test_tensorrt_preset_symmetric_and_calibration_cache(
     tmp_path: Path, dataset: dict, models
 ) -> None:
@@ -290,6 +324,39 @@ def test_tensorrt_preset_symmetric_and_calibration_cache(
     assert 0.9 < parsed["image"] <= 1.0  # inputs are normalised to [-1, 1]
     clipped = [v for k, v in parsed.items() if k.endswith("Clip_output_0")]
     assert clipped and max(clipped) <= 6.0 + 1e-5  # ReLU6 outputs never exceed 6
+
+
+def test_calibration_in_chunks_sees_every_frame(tmp_path: Path, dataset: dict, models) -> None:
+    # frames are fed a couple at a time (bounded memory); the ranges must still cover all of them
+    images = np.stack([dataset["images"][f.rel] for f in dataset["frames"][:5]])
+    reader = FrameReader(str(models["logits"]), images)
+
+    def ranges(method: str, chunked: bool) -> dict[str, tuple[float, float]]:
+        calibrator = create_calibrator(
+            models["logits"],
+            [],
+            augmented_model_path=str(tmp_path / f"{method}{chunked}.onnx"),
+            calibrate_method=quantize._METHODS[method],
+            extra_options=quantize.calibrator_options(CalibrationConfig(method=method)),
+        )
+        if chunked:
+            data = quantize.calibrate_in_chunks(calibrator, reader)
+        else:
+            calibrator.collect_data(reader)
+            reader.rewind()
+            data = calibrator.compute_data()
+        return {
+            k: tuple(float(np.asarray(v).reshape(-1)[0]) for v in t.range_value)
+            for k, t in data.data.items()
+        }
+
+    assert ranges("minmax", True) == ranges("minmax", False)  # exact: min/max merge
+    whole, chunked = ranges("percentile", False), ranges("percentile", True)
+    assert whole.keys() == chunked.keys() and len(whole) > 50
+    for name, (lo, hi) in whole.items():  # histograms merged across chunks: re-binned, close
+        width = hi - lo
+        assert chunked[name][0] == pytest.approx(lo, abs=0.05 * width), name
+        assert chunked[name][1] == pytest.approx(hi, abs=0.05 * width), name
 
 
 def test_tensorrt_cache_format(tmp_path: Path) -> None:

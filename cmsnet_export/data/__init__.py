@@ -19,6 +19,7 @@ from cmsnet_export.data.kamino import (
     scan_kamino,
     sequence_of,
     split_by_sequence,
+    spread,
 )
 from cmsnet_export.data.labelme import (
     CLASS_IDS,
@@ -63,6 +64,7 @@ __all__ = [
     "scan_kamino",
     "sequence_of",
     "split_by_sequence",
+    "spread",
     "strip_instance",
     "write_labelme",
 ]

@@ -96,6 +96,19 @@ class KaminoSet:
         }
 
 
+def spread(frames: Sequence[Frame], n: int) -> list[Frame]:
+    """``n`` frames evenly spaced over ``frames`` (all of them when there are fewer).
+
+    For commands that look at a few frames of a split: a split lists its sequences one after
+    another, and consecutive frames of one sequence are near duplicates, so the first ``n`` would
+    measure one scene ``n`` times.
+    """
+    if n >= len(frames):
+        return list(frames)
+    picks = np.linspace(0, len(frames) - 1, n).round().astype(int)
+    return [frames[i] for i in picks]
+
+
 def sequence_of(name: str) -> str:
     """``avlnortk001_000050.json`` → ``avlnortk001`` (a name without ``_`` is its own sequence)."""
     stem = PurePosixPath(name).stem

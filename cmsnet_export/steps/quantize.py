@@ -23,7 +23,9 @@ the step fails with the numbers if ``max_excluded`` nodes are not enough. Node n
 
 from __future__ import annotations
 
+import contextlib
 import fnmatch
+import io
 import math
 import re
 import shutil
@@ -55,6 +57,7 @@ from .base import StepConfig, StepContext, StepResult
 from .bias_correction import apply_bias_corrections, fake_quantize, measure_bias_corrections
 from .calibration import CalibrationConfig, FrameReader, select_calibration_frames, tag_counts
 from .equalize import equalize as cross_layer_equalize
+from .float_islands import keep_float_islands
 
 #: Calibration frames the per-tensor SQNR is measured on. Every intermediate tensor of both
 #: graphs is held for one frame at a time (CM3 at 483×769: ~0.6 GB float, ~1.5 GB for the QDQ
@@ -269,6 +272,24 @@ def calibrator_options(calibration: CalibrationConfig) -> dict[str, Any]:
     return {}
 
 
+#: Frames per ``collect_data`` call. onnxruntime's histogram calibrators (entropy, percentile)
+#: keep every activation of every frame they are given until the call ends: ~0.56 GB per CM3
+#: frame at 483×769, so 32 frames in one call peaked at 18 GB RSS. Their collector merges
+#: histograms across calls (min–max merges ranges), so feeding a few frames per call bounds the
+#: memory at the cost of onnxruntime's re-binning when a later chunk widens a range.
+CALIBRATION_CHUNK = 2
+
+
+def calibrate_in_chunks(calibrator: Any, reader: FrameReader) -> Any:
+    """The ranges ``calibrator`` computes from ``reader``'s frames, fed ``CALIBRATION_CHUNK`` at a
+    time (onnxruntime's ``TensorsData``)."""
+    with contextlib.redirect_stdout(io.StringIO()):  # its progress prints, once per call
+        for start in range(0, len(reader), CALIBRATION_CHUNK):
+            calibrator.collect_data(reader.subset(start, start + CALIBRATION_CHUNK))
+        reader.rewind()
+        return calibrator.compute_data()
+
+
 def tensor_amax(
     model_path: Path,
     reader: FrameReader,
@@ -283,10 +304,7 @@ def tensor_amax(
         calibrate_method=_METHODS[calibration.method],
         extra_options=calibrator_options(calibration),
     )
-    reader.rewind()
-    calibrator.collect_data(reader)
-    reader.rewind()
-    data = calibrator.compute_data()
+    data = calibrate_in_chunks(calibrator, reader)
     amax = {}
     for name, td in data.data.items():
         lo, hi = (float(np.asarray(v).reshape(-1)[0]) for v in td.range_value)
@@ -662,10 +680,7 @@ class _Run:
             calibrate_method=_METHODS[self.config.calibration.method],
             extra_options=calibrator_options(self.config.calibration),
         )
-        self.reader.rewind()
-        calibrator.collect_data(self.reader)
-        self.reader.rewind()
-        save_tensors_data(calibrator.compute_data(), self.ranges)
+        save_tensors_data(calibrate_in_chunks(calibrator, self.reader), self.ranges)
 
     def quantize(self, excluded: list[str]) -> Path:
         source = self.tmp / "float_input.onnx"
@@ -693,6 +708,10 @@ class _Run:
             calibration_cache_path=str(self.ranges),  # measured by calibrate()
         )
         self.reader.rewind()
+        if self.config.target != "tensorrt":
+            quantized = onnx.load(str(self.out))
+            if keep_float_islands(quantized):
+                onnx.save(quantized, str(self.out))
         return source
 
 
