@@ -274,7 +274,7 @@ def calibrator_options(calibration: CalibrationConfig) -> dict[str, Any]:
 
 #: Frames per ``collect_data`` call. onnxruntime's histogram calibrators (entropy, percentile)
 #: keep every activation of every frame they are given until the call ends: ~0.56 GB per CM3
-#: frame at 483×769, so 32 frames in one call peaked at 18 GB RSS. Their collector merges
+#: frame at 483×769, so 32 frames in one call peaked at 17.7 GB RSS. Their collector merges
 #: histograms across calls (min–max merges ranges), so feeding a few frames per call bounds the
 #: memory at the cost of onnxruntime's re-binning when a later chunk widens a range.
 CALIBRATION_CHUNK = 2
