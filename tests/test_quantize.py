@@ -359,6 +359,29 @@ def test_calibration_in_chunks_sees_every_frame(tmp_path: Path, dataset: dict, m
         assert chunked[name][1] == pytest.approx(hi, abs=0.05 * width), name
 
 
+def test_sqnr_in_groups_equals_all_at_once(
+    tmp_path: Path, dataset: dict, models, monkeypatch
+) -> None:
+    ctx, _ = _quantize(tmp_path, dataset, models["logits"])
+    images = np.stack([dataset["images"][f.rel] for f in dataset["frames"][:2]])
+    reader = FrameReader(str(models["logits"]), images)
+
+    def sqnr(groups: int) -> dict:
+        monkeypatch.setattr(quantize, "SQNR_GROUPS", groups)
+        work = tmp_path / f"sqnr{groups}"
+        work.mkdir()
+        result = quantize.activation_sqnr(models["logits"], ctx.onnx_path, reader, work, 2)
+        assert not list(work.iterdir())  # its augmented graphs are removed
+        return result
+
+    whole = sqnr(1)
+    assert len(whole) > 50 and all("xmodel_sqnr_db" in v for v in whole.values())
+    grouped = sqnr(3)
+    assert grouped.keys() == whole.keys()
+    for name, values in whole.items():
+        assert grouped[name] == pytest.approx(values), name
+
+
 def test_tensorrt_cache_format(tmp_path: Path) -> None:
     path = quantize.write_tensorrt_cache(
         {"input:0": 1.0, "x": 127.0 / 128.0}, tmp_path / "c.cache", "10.14.1"

@@ -24,8 +24,10 @@ the step fails with the numbers if ``max_excluded`` nodes are not enough. Node n
 from __future__ import annotations
 
 import contextlib
+import copy
 import fnmatch
 import io
+import itertools
 import math
 import re
 import shutil
@@ -46,6 +48,7 @@ from onnxruntime.quantization import (
 )
 from onnxruntime.quantization import qdq_loss_debug as qdq_debug
 from onnxruntime.quantization.calibrate import save_tensors_data
+from onnxruntime.quantization.quant_utils import DEQUANT_OUTPUT_SUFFIX, QUANT_INPUT_SUFFIX
 from onnxruntime.quantization.registry import QDQRegistry, QLinearOpsRegistry
 from onnxruntime.quantization.shape_inference import quant_pre_process
 from pydantic import Field, field_validator, model_validator
@@ -59,10 +62,15 @@ from .calibration import CalibrationConfig, FrameReader, select_calibration_fram
 from .equalize import equalize as cross_layer_equalize
 from .float_islands import keep_float_islands
 
-#: Calibration frames the per-tensor SQNR is measured on. Every intermediate tensor of both
-#: graphs is held for one frame at a time (CM3 at 483×769: ~0.6 GB float, ~1.5 GB for the QDQ
-#: graph's pre/post pairs), and a couple of frames rank tensors as well as many.
+#: Calibration frames the per-tensor SQNR is measured on, one at a time: a couple of frames rank
+#: tensors as well as many.
 SQNR_FRAMES = 2
+#: Groups each frame's saved activations are split into, one pass per group. All of them at once
+#: is ~0.6 GB float + ~1.5 GB for the QDQ graph's pre/post pairs for CM3 at 483×769, four times
+#: that for CM0 at OS8 (its recipe peaked at 5.5 GB RSS).
+SQNR_GROUPS = 4
+#: The suffix ``qdq_loss_debug`` gives the tensors it saves.
+_SAVED = "_ReshapedSavedOutput"
 #: Ops never quantized for TensorRT: its QDQ Softmax must be symmetric (onnxruntime's is not)
 #: and ArgMax outputs indices; both stay in float/int.
 TENSORRT_FLOAT_OPS = frozenset({"Softmax", "ArgMax"})
@@ -445,6 +453,28 @@ def _flat(values: list[np.ndarray]) -> np.ndarray:
     return arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
 
 
+def _activation(name: str) -> str:
+    """The activation a QDQ graph's tensor belongs to (its name without Q/DQ suffixes)."""
+    for suffix in (QUANT_INPUT_SUFFIX, DEQUANT_OUTPUT_SUFFIX + "_1", DEQUANT_OUTPUT_SUFFIX):
+        if name.endswith(suffix):
+            return name[: -len(suffix)]
+    return name
+
+
+def _saved_subset(augmented: onnx.ModelProto, keep: set[str], path: Path) -> Path:
+    """``augmented`` saving only the activations in ``keep`` (plus its own outputs)."""
+    model = copy.deepcopy(augmented)
+    saved = {o.name for o in model.graph.output if o.name.endswith(_SAVED)}
+    drop = {n for n in saved if _activation(n[: -len(_SAVED)]) not in keep}
+    outputs = [o for o in model.graph.output if o.name not in drop]
+    nodes = [n for n in model.graph.node if not set(n.output) & drop]
+    del model.graph.output[:], model.graph.node[:]
+    model.graph.output.extend(outputs)
+    model.graph.node.extend(nodes)
+    onnx.save(model, str(path))
+    return path
+
+
 def activation_sqnr(
     float_path: Path, qdq_path: Path, reader: FrameReader, workdir: Path, frames: int
 ) -> dict[str, dict[str, float]]:
@@ -452,8 +482,9 @@ def activation_sqnr(
 
     ``sqnr_db`` is the tensor's own quantization noise (value before vs after its Q→DQ in the
     int8 graph); ``xmodel_sqnr_db`` compares the int8 graph's value with the float graph's, so it
-    includes everything upstream. Frames are run one at a time and the norms summed, which
-    gives the SQNR over all frames while holding one frame's tensors at a time.
+    includes everything upstream. Frames are run one at a time and the norms summed, and each
+    frame's activations are saved ``SQNR_GROUPS`` groups at a time (one pass per group): the
+    memory is that of one group of one frame's tensors, whatever the resolution.
     """
     float_aug, qdq_aug = workdir / "sqnr_float.onnx", workdir / "sqnr_qdq.onnx"
     qdq_debug.modify_model_output_intermediate_tensors(str(float_path), str(float_aug))
@@ -461,12 +492,31 @@ def activation_sqnr(
     folded = _folded_activations(
         onnx.load(str(float_path)), onnx.load(str(qdq_path), load_external_data=False)
     )
+    float_model, qdq_model = onnx.load(str(float_aug)), onnx.load(str(qdq_aug))
+    activations = list(
+        dict.fromkeys(
+            _activation(o.name[: -len(_SAVED)])
+            for o in qdq_model.graph.output
+            if o.name.endswith(_SAVED)
+        )
+    )
+    size = -(-len(activations) // SQNR_GROUPS)
+    groups = []
+    for g in range(0, len(activations), size):
+        keep = set(activations[g : g + size])
+        groups.append(
+            (
+                _saved_subset(float_model, keep, workdir / f"sqnr_float_{g}.onnx"),
+                _saved_subset(qdq_model, keep, workdir / f"sqnr_qdq_{g}.onnx"),
+            )
+        )
+    del float_model, qdq_model
     sums: dict[str, list[float]] = {}
-    for i in range(min(frames, len(reader))):
+    for i, (float_group, qdq_group) in itertools.product(range(min(frames, len(reader))), groups):
         one = reader.subset(i, i + 1)
-        float_acts = qdq_debug.collect_activations(str(float_aug), one)
+        float_acts = qdq_debug.collect_activations(str(float_group), one)
         one.rewind()
-        qdq_acts = qdq_debug.collect_activations(str(qdq_aug), one)
+        qdq_acts = qdq_debug.collect_activations(str(qdq_group), one)
         matching = qdq_debug.create_activation_matching(qdq_acts, float_acts)
         for name, match in matching.items():
             pre = _flat(match["pre_qdq"])
@@ -484,7 +534,7 @@ def activation_sqnr(
                     acc[2] += float(np.dot(ref, ref))
                     acc[3] += float(np.dot(diff, diff))
         del float_acts, qdq_acts, matching
-    for path in (float_aug, qdq_aug):
+    for path in (float_aug, qdq_aug, *itertools.chain.from_iterable(groups)):
         path.unlink(missing_ok=True)
     return {
         name: {
