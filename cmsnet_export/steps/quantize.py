@@ -69,8 +69,10 @@ SQNR_FRAMES = 2
 #: is ~0.6 GB float + ~1.5 GB for the QDQ graph's pre/post pairs for CM3 at 483×769, four times
 #: that for CM0 at OS8 (its recipe peaked at 5.5 GB RSS).
 SQNR_GROUPS = 4
-#: The suffix ``qdq_loss_debug`` gives the tensors it saves.
-_SAVED = "_ReshapedSavedOutput"
+#: The suffixes ``qdq_loss_debug`` names tensors with (its own constants: a rename there fails
+#: here loudly instead of silently saving nothing).
+_SAVED = qdq_debug._TENSOR_SAVE_POSTFIX
+_QDQ_SUFFIXES = (QUANT_INPUT_SUFFIX, qdq_debug._POST_QDQ_POSTFIX1, DEQUANT_OUTPUT_SUFFIX)
 #: Ops never quantized for TensorRT: its QDQ Softmax must be symmetric (onnxruntime's is not)
 #: and ArgMax outputs indices; both stay in float/int.
 TENSORRT_FLOAT_OPS = frozenset({"Softmax", "ArgMax"})
@@ -455,7 +457,7 @@ def _flat(values: list[np.ndarray]) -> np.ndarray:
 
 def _activation(name: str) -> str:
     """The activation a QDQ graph's tensor belongs to (its name without Q/DQ suffixes)."""
-    for suffix in (QUANT_INPUT_SUFFIX, DEQUANT_OUTPUT_SUFFIX + "_1", DEQUANT_OUTPUT_SUFFIX):
+    for suffix in _QDQ_SUFFIXES:
         if name.endswith(suffix):
             return name[: -len(suffix)]
     return name
