@@ -132,7 +132,9 @@ def test_bench_json_fields(
     assert "4" not in result["latency"] and "static batch of 1" in result["skipped"]["4"]
     assert "batch 4: not timed: the graph has a static batch of 1" in capsys.readouterr().err
     assert result["date"] and result["threads"] == 1
-    assert result["memory"]["runtime_mb"] > 0  # session loaded and warmed, library excluded
+    # in this long-lived pytest process a new session may reuse freed heap (RSS delta 0.0), so
+    # the value itself is checked where bench really runs: a fresh process (next test)
+    assert isinstance(result["memory"]["runtime_mb"], float) and result["memory"]["runtime_mb"] >= 0
     # a dynamic-batch uint8 NHWC graph is timed at every batch, on camera-like bytes
     dyn = bench(dynamic_uint8_graph(tmp_path / "dyn.onnx"), iterations=2, warmup=0, threads=1)
     assert set(dyn["latency"]) == {"1", "4"} and not dyn["skipped"]
@@ -155,7 +157,9 @@ def test_bench_runs_without_the_package(artefact: Path, tmp_path: Path) -> None:
     )
     done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
-    assert json.loads((tmp_path / "x.json").read_text())["latency"]["1"]["iterations"] == 2
+    written = json.loads((tmp_path / "x.json").read_text())
+    assert written["latency"]["1"]["iterations"] == 2
+    assert written["memory"]["runtime_mb"] > 0  # session loaded and warmed, library excluded
 
 
 def test_timing_harness_keeps_the_heap_mapped() -> None:
