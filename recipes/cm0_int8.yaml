@@ -16,7 +16,7 @@ steps:
   - quantize:
       calibration: {frames: 32, split: train, stratify: condition, method: minmax, seed: 0}
       per_channel: true
-      bias_correction: true   # measured: fewer nodes kept in float for the same budget
+      bias_correction: true   # x5.04 vs x4.86 without, measured before float nodes ran really float (README)
       target: onnxruntime
       accuracy: {max_miou_drop: 0.3, max_condition_drop: 0.6, min_pixel_agreement: 0.995, max_excluded: 24}
 report:
