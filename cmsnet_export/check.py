@@ -17,8 +17,9 @@ from typing import Any
 
 import numpy as np
 
+from .artefact_metadata import ArtefactMetadata, prepare_input, resolve_metadata
 from .bench import LoadedModel, sha256
-from .data.kamino import load_frames, normalise_batch, spread
+from .data.kamino import load_frames, spread
 from .data.labelme import CLASSES
 from .data.sample import resolve_data
 from .errors import CmsnetError
@@ -48,16 +49,23 @@ class OpenVinoPredictor:
     bf16, which is not the artefact being checked.
     """
 
-    def __init__(self, path: str | Path, threads: int = 2, device: str = "CPU") -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        threads: int = 2,
+        device: str = "CPU",
+        metadata: ArtefactMetadata | None = None,
+    ) -> None:
+        self.metadata = metadata or resolve_metadata(path)
         self._model = LoadedModel(Path(path), "openvino", [device], threads)
         self.name = f"openvino-{device.lower()}"
         self.runtime = self._model.runtime
-        self.uint8_input = self._model.dtype == np.uint8
+        self.uint8_input = self.metadata.input.dtype == "uint8"
         first = self._model.shape[0]
         self.batch_dim: int | str = first if isinstance(first, int) else "batch"
 
     def prepare(self, frames: np.ndarray) -> np.ndarray:
-        return np.ascontiguousarray(frames) if self.uint8_input else normalise_batch(frames)
+        return prepare_input(frames, self.metadata.input)
 
     def raw(self, batch: np.ndarray) -> np.ndarray:
         result = self._model.run(batch)  # OpenVINO's result map: the first output is the labels
@@ -93,10 +101,14 @@ def available_runtimes() -> dict[str, str | None]:
     return out
 
 
-def make_predictor(name: str, path: Path, threads: int) -> Any:
+def make_predictor(
+    name: str, path: Path, threads: int, metadata: ArtefactMetadata | None = None
+) -> Any:
     if name == "openvino-cpu":
-        return OpenVinoPredictor(path, threads)
-    predictor = OrtPredictor(path, threads=threads, providers=_ORT_PROVIDERS.get(name), name=name)
+        return OpenVinoPredictor(path, threads, metadata=metadata)
+    predictor = OrtPredictor(
+        path, threads=threads, providers=_ORT_PROVIDERS.get(name), name=name, metadata=metadata
+    )
     if name != REFERENCE:
         used = predictor.session.get_providers()
         if used[0] != _ORT_PROVIDERS[name][0]:
@@ -113,6 +125,8 @@ def runtime_description(name: str, predictor: Any) -> str:
 
 
 def graph_input_size(predictor: OrtPredictor, path: Path) -> tuple[int, int]:
+    if predictor.metadata.input.size:
+        return predictor.metadata.input.size
     shape = predictor.session.get_inputs()[0].shape
     dims = shape[1:3] if predictor.uint8_input else shape[2:4]
     if not all(isinstance(d, int) for d in dims):
@@ -178,6 +192,7 @@ def check(
     split: str = "test",
     size: tuple[int, int] | None = None,
     log: Callable[[str], None] = lambda _: None,
+    metadata: ArtefactMetadata | None = None,
 ) -> dict[str, Any]:
     """Run the artefact in every runtime present (or those in ``runtimes``) on the same frames.
 
@@ -202,11 +217,12 @@ def check(
         chosen = [r for r in RUNTIMES if r in runtimes or r == REFERENCE]
     else:
         chosen = [r for r in RUNTIMES if present[r] is None]
-    predictors = {REFERENCE: make_predictor(REFERENCE, path, threads)}
+    metadata = metadata or resolve_metadata(path)
+    predictors = {REFERENCE: make_predictor(REFERENCE, path, threads, metadata)}
     broken: dict[str, str] = {}
     for name in chosen[1:]:
         try:
-            predictors[name] = make_predictor(name, path, threads)
+            predictors[name] = make_predictor(name, path, threads, metadata)
         except CmsnetError as exc:
             # a runtime that cannot load the artefact is a finding of the check, not a usage error
             broken[name] = exc.message
@@ -221,7 +237,7 @@ def check(
             raw = np.asarray(p.raw(p.prepare(images[i : i + 1])))
             raws[name].append(raw)
             predictions[name].append(to_labels(raw, size)[0])
-    results, failures = agreement_report(predictions, raws, labels, threshold)
+    results, failures = agreement_report(predictions, raws, labels, threshold, metadata.class_names)
     timed = time_interleaved(
         {n: (p.raw, runtime_description(n, p)) for n, p in predictors.items()},
         {n: p.prepare(images[:1]) for n, p in predictors.items()},

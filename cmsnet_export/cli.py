@@ -11,7 +11,7 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.table import Table
@@ -40,6 +40,34 @@ def _size(text: str) -> tuple[int, int]:
 
 def say(message: str) -> None:
     console.print(message, highlight=False, soft_wrap=True)
+
+
+# An ONNX file without cmsnet-export metadata says nothing about its preprocessing or classes:
+# these two options stand in for it (they never override an artefact's own metadata).
+InputFormatOption = Annotated[
+    str | None,
+    typer.Option(
+        "--input-format",
+        help="ONNX without cmsnet metadata only: float_nchw (x/127.5-1) | uint8_nhwc",
+    ),
+]
+ClassesOption = Annotated[
+    str | None,
+    typer.Option(help="ONNX without cmsnet metadata only: class names, comma-separated"),
+]
+
+
+def _metadata(path: Path, input_format: str | None, classes: str | None) -> Any:
+    """The artefact's metadata (or the options standing in for it); ``None`` for a checkpoint."""
+    from .artefact_metadata import parse_classes, resolve_metadata
+
+    if path.suffix != ".onnx":
+        return None
+    if input_format not in (None, "float_nchw", "uint8_nhwc"):
+        raise CmsnetError(
+            f"--input-format: expected float_nchw or uint8_nhwc, got {input_format!r}"
+        )
+    return resolve_metadata(path, input_format, parse_classes(classes))  # type: ignore[arg-type]
 
 
 @app.command()
@@ -133,12 +161,15 @@ def eval_(
     input: Annotated[str | None, typer.Option("--input", help="HxW (ONNX: from the graph)")] = None,
     strict: Annotated[bool, typer.Option(help="a corrupt frame is an error")] = False,
     as_json: Annotated[bool, typer.Option("--json")] = False,
+    input_format: InputFormatOption = None,
+    classes: ClassesOption = None,
 ) -> None:
     """Every metric per class, overall and per condition, on a split of a Kamino tree."""
     from .evaluate_cli import evaluate_model
 
+    metadata = _metadata(model, input_format, classes) if model.is_file() else None
     result = evaluate_model(
-        model, data, split, frames, _size(input) if input else None, strict, say
+        model, data, split, frames, _size(input) if input else None, strict, say, metadata
     )
     if as_json:
         typer.echo(json.dumps(result))
@@ -244,12 +275,22 @@ def check(
     iterations: Annotated[int, typer.Option(min=1, help="latency runs per runtime")] = 5,
     threads: Annotated[int, typer.Option(min=1)] = 2,
     as_json: Annotated[bool, typer.Option("--json")] = False,
+    input_format: InputFormatOption = None,
+    classes: ClassesOption = None,
 ) -> None:
     """Same frames in every runtime present; exit 1 if one disagrees with ONNX Runtime CPU."""
     from .check import check as run_check
 
     result = run_check(
-        artifact, data, frames, runtime, threshold, iterations=iterations, threads=threads, log=say
+        artifact,
+        data,
+        frames,
+        runtime,
+        threshold,
+        iterations=iterations,
+        threads=threads,
+        log=say,
+        metadata=_metadata(artifact, input_format, classes),
     )
     if as_json:
         typer.echo(json.dumps(result))
@@ -342,6 +383,8 @@ def robustness(
     out: Annotated[Path, typer.Option(help="folder for robustness.json/.html/.png")] = Path(
         "robustness"
     ),
+    input_format: InputFormatOption = None,
+    classes: ClassesOption = None,
 ) -> None:
     """Fog and Gaussian-noise curves: reference vs artefact mIoU at increasing severity."""
     from .robustness import robustness as run_robustness
@@ -350,7 +393,16 @@ def robustness(
         parsed = [float(v) for v in levels.split(",") if v.strip()]
     except ValueError:
         raise CmsnetError(f"--levels: expected numbers such as 0,0.5,1, got {levels!r}") from None
-    result = run_robustness(artifact, reference, data, frames, parsed, out_dir=out, log=say)
+    result = run_robustness(
+        artifact,
+        reference,
+        data,
+        frames,
+        parsed,
+        out_dir=out,
+        log=say,
+        metadata=_metadata(artifact, input_format, classes),
+    )
     for name, rows in result["curves"].items():
         worst = max(rows, key=lambda r: r["drop_pp"] if r["drop_pp"] is not None else -1e9)
         say(
@@ -376,6 +428,72 @@ def verify(
         f"[green]verified[/green] {folder}: sha256 ok, mIoU {100 * (result['miou_measured'] or 0):.2f} % "
         f"on {result['frames']} frames (report {100 * (result['miou_report'] or 0):.2f} %)"
     )
+
+
+@app.command()
+def describe(
+    artifact: Annotated[Path, typer.Argument(help="ONNX artefact")],
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """What an artefact says about itself: metadata, I/O, ops, MACs, size, each conv's precision."""
+    from .describe import describe as run_describe
+    from .describe import describe_lines
+
+    result = run_describe(artifact)
+    if as_json:
+        typer.echo(json.dumps(result))
+        return
+    for line in describe_lines(result):
+        say(line)
+
+
+@app.command()
+def predict(
+    artifact: Annotated[Path, typer.Argument(help="ONNX artefact")],
+    inputs: Annotated[
+        list[Path],
+        typer.Argument(help="images, folders, a Kamino root, LabelMe files, videos"),
+    ],
+    out: Annotated[Path, typer.Option(help="folder for the label PNGs, overlays, videos")],
+    runtime: Annotated[str, typer.Option(help="onnxruntime | openvino")] = "onnxruntime",
+    overlay: Annotated[bool, typer.Option(help="also write the labels over the image")] = False,
+    video: Annotated[
+        bool, typer.Option(help="a video input gives one overlay video (else PNGs per frame)")
+    ] = False,
+    compare: Annotated[
+        Path | None,
+        typer.Option(help="another artefact: side-by-side overlays and the disagreement map"),
+    ] = None,
+    threads: Annotated[int, typer.Option(min=1)] = 2,
+    input_format: InputFormatOption = None,
+    classes: ClassesOption = None,
+) -> None:
+    """Colourised labels (the report's palette) for the team's own images and videos."""
+    from .predict import predict as run_predict
+
+    if runtime not in ("onnxruntime", "openvino"):
+        raise CmsnetError(f"--runtime: expected onnxruntime or openvino, got {runtime!r}")
+    result = run_predict(
+        artifact,
+        inputs,
+        out,
+        runtime,  # type: ignore[arg-type]
+        overlays=overlay,
+        video=video,
+        compare=compare,
+        threads=threads,
+        metadata=_metadata(artifact, input_format, classes),
+        warn=lambda line: console.print(
+            f"[yellow]{line}[/yellow]", highlight=False, soft_wrap=True
+        ),
+    )
+    say(f"[green]wrote {len(result.written)} file(s) to {out}[/green] ({result.frames} frames)")
+    for name, agreement in result.agreement.items():
+        say(f"{name}: the two artefacts agree on {100 * agreement:.2f} % of pixels")
+    if result.failed:
+        raise CmsnetError(
+            f"{len(result.failed)} input(s) could not be read: " + ", ".join(result.failed), out
+        )
 
 
 @app.command()

@@ -9,8 +9,8 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
+from .artefact_metadata import ArtefactMetadata
 from .data.kamino import load_frames
-from .data.labelme import CLASSES
 from .data.sample import resolve_data
 from .errors import CmsnetError
 from .evaluate import evaluate
@@ -18,19 +18,20 @@ from .runtimes import OrtPredictor, Predictor, TorchPredictor
 
 
 def _predictor(
-    model: Path, size: tuple[int, int] | None
+    model: Path, size: tuple[int, int] | None, metadata: ArtefactMetadata | None
 ) -> tuple[Predictor, tuple[int, int], list[str]]:
     if not model.is_file():
         raise CmsnetError("model file not found", model)
     if model.suffix == ".onnx":
-        predictor = OrtPredictor(model)
-        shape = predictor.session.get_inputs()[0].shape
-        dims = shape[1:3] if predictor.uint8_input else shape[2:4]
+        predictor = OrtPredictor(model, metadata=metadata)
+        size = size or predictor.metadata.input.size
         if size is None:
+            shape = predictor.session.get_inputs()[0].shape
+            dims = shape[1:3] if predictor.uint8_input else shape[2:4]
             if not all(isinstance(d, int) for d in dims):
                 raise CmsnetError("the graph has no static input size; give --input HxW", model)
             size = (int(dims[0]), int(dims[1]))
-        return predictor, size, list(CLASSES)
+        return predictor, size, predictor.metadata.class_names
     from .checkpoint import load_checkpoint
 
     ckpt = load_checkpoint(model)
@@ -45,8 +46,9 @@ def evaluate_model(
     size: tuple[int, int] | None,
     strict: bool,
     log: Callable[[str], None],
+    metadata: ArtefactMetadata | None = None,
 ) -> dict[str, Any]:
-    predictor, size, classes = _predictor(model, size)
+    predictor, size, classes = _predictor(model, size, metadata)
     data = resolve_data(data_root, strict=strict)
     frames, images, labels = load_frames(data.split(split)[:limit], size, strict=strict, warn=log)
     result = evaluate({"model": predictor}, frames, images, labels, classes)["model"]

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from .artefact_metadata import update_file
 from .bench import cpu_name, fresh_process_memory_mb, sha256
 from .checkpoint import load_checkpoint
 from .data.kamino import Frame, load_frames
@@ -203,6 +204,9 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
         )
     assert ctx.onnx_path is not None
     artifact = ctx.onnx_path
+    provenance = _provenance(recipe, recipe_sha)
+    for path in {p for p in (artifact, ctx.float_onnx_path) if p is not None}:
+        update_file(path, **provenance)
     torch_model_macs = count_macs(ctx.model, input_size)  # type: ignore[arg-type]
     reference_layers = layer_table(reference, input_size)  # type: ignore[arg-type]
     onnx_macs = conv_macs(ctx.float_onnx_path or artifact)
@@ -352,6 +356,23 @@ def _write_html(
     from .report.html import write_html
 
     write_html(report, workdir / "report.html", examples=(images, labels, results))
+
+
+def _provenance(recipe: Recipe, recipe_sha: str) -> dict[str, Any]:
+    """Recipe and checkpoint fingerprints for the artefact's metadata (and the Keras source's,
+    when the checkpoint was imported from one and its sidecar says so)."""
+    checkpoint: dict[str, Any] = {"sha256": sha256(recipe.model.checkpoint)}
+    sidecar = recipe.model.checkpoint.with_suffix(".json")
+    source = (
+        json.loads(sidecar.read_text()).get("provenance", {}) if sidecar.is_file() else {}
+    ) or {}
+    if source.get("source_sha256"):
+        checkpoint["source"] = {
+            "path": str(source.get("source")),
+            "sha256": source["source_sha256"],
+            "format": source.get("format"),
+        }
+    return {"recipe": {"name": recipe.name, "sha256": recipe_sha}, "checkpoint": checkpoint}
 
 
 def _training_summary(checkpoint: Path) -> dict[str, Any]:

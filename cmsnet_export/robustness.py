@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from .artefact_metadata import ArtefactMetadata
 from .data.kamino import load_frames, spread
 from .data.sample import resolve_data
 from .errors import CmsnetError
@@ -80,6 +81,7 @@ def robustness(
     seed: int = 0,
     threads: int = 2,
     log: Callable[[str], None] = lambda _: None,
+    metadata: ArtefactMetadata | None = None,
 ) -> dict[str, Any]:
     """mIoU of the reference (PyTorch checkpoint) and the artefact at each impairment level.
 
@@ -103,7 +105,7 @@ def robustness(
     checkpoint = load_checkpoint(reference_checkpoint)
     size = (int(checkpoint.config.input_size[0]), int(checkpoint.config.input_size[1]))
     reference = TorchPredictor(checkpoint.model, threads=threads)
-    artifact = OrtPredictor(artifact_onnx, threads=threads)
+    artifact = OrtPredictor(artifact_onnx, threads=threads, metadata=metadata)
     shape = artifact.session.get_inputs()[0].shape
     dims = shape[1:3] if artifact.uint8_input else shape[2:4]
     if all(isinstance(d, int) for d in dims) and tuple(dims) != size:

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .artefact_metadata import ArtefactMetadata, prepare_input, resolve_metadata
 from .data.kamino import normalise_batch
 from .errors import CmsnetError
 
@@ -77,7 +78,8 @@ def ort_providers(requested: list[str] | None = None) -> list[str]:
 
 
 class OrtPredictor:
-    """An ONNX file in ONNX Runtime; input layout (float NCHW or uint8 NHWC) read from the graph."""
+    """An ONNX file in ONNX Runtime, fed as its metadata says (``metadata`` stands in for a bare
+    ONNX file's; without either, :func:`resolve_metadata` says which options to pass)."""
 
     def __init__(
         self,
@@ -85,8 +87,11 @@ class OrtPredictor:
         threads: int = 2,
         providers: list[str] | None = None,
         name: str = "onnxruntime",
+        metadata: ArtefactMetadata | None = None,
     ) -> None:
         import onnxruntime as ort
+
+        self.metadata = metadata or resolve_metadata(path)
 
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
@@ -102,11 +107,11 @@ class OrtPredictor:
         self.threads = threads
         inp = self.session.get_inputs()[0]
         self.input_name = inp.name
-        self.uint8_input = inp.type == "tensor(uint8)"
+        self.uint8_input = self.metadata.input.dtype == "uint8"
         self.batch_dim = inp.shape[0]
 
     def prepare(self, frames: np.ndarray) -> np.ndarray:
-        return np.ascontiguousarray(frames) if self.uint8_input else normalise_batch(frames)
+        return prepare_input(frames, self.metadata.input)
 
     def raw(self, batch: np.ndarray) -> np.ndarray:
         return self.session.run(None, {self.input_name: batch})[0]

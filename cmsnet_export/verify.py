@@ -12,7 +12,6 @@ from typing import Any
 
 from .bench import sha256
 from .data.kamino import load_frames
-from .data.labelme import CLASSES
 from .data.sample import builtin_sample, resolve_data
 from .errors import CmsnetError
 from .metrics import ConfusionMatrix, scores
@@ -59,10 +58,11 @@ def verify(folder: Path) -> dict[str, Any]:
     h, w = report["model"]["input_shape"][2:]
     frames, images, labels = load_frames([by_rel[r] for r in record["frames"]], (h, w))
     predictor = OrtPredictor(artifact)
-    cm = ConfusionMatrix(len(CLASSES))
+    classes = predictor.metadata.class_names
+    cm = ConfusionMatrix(len(classes))
     for i in range(len(frames)):
         cm.update(labels[i], predictor(images[i : i + 1])[0])
-    measured = scores(cm, CLASSES).miou
+    measured = scores(cm, classes).miou
     delta = 100 * abs((measured or 0) - (record["miou"] or 0))
     result = {
         "folder": str(folder),

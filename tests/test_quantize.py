@@ -22,7 +22,15 @@ from onnxruntime.quantization import create_calibrator
 from onnxruntime.quantization.shape_inference import quant_pre_process
 from pydantic import ValidationError
 
+from cmsnet_export.artefact_metadata import (
+    ArtefactMetadata,
+    InputSpec,
+    OutputSpec,
+    class_specs,
+    set_metadata,
+)
 from cmsnet_export.data.kamino import Frame, KaminoSet, normalise_batch
+from cmsnet_export.data.labelme import CLASSES
 from cmsnet_export.errors import RecipeError
 from cmsnet_export.models import build
 from cmsnet_export.steps import fp16, quantize
@@ -67,6 +75,21 @@ def _export(model: torch.nn.Module, output: str, path: Path) -> Path:
             output_names=["labels"],
             dynamo=False,
         )
+    graph = onnx.load(str(path))  # what the export step writes, so predictors know the input
+    set_metadata(
+        graph,
+        ArtefactMetadata(
+            arrangement="CM3",
+            classes=class_specs(CLASSES),
+            input=InputSpec.of("float_nchw", height=SIZE[0], width=SIZE[1]),
+            output=OutputSpec(
+                name="labels",
+                kind="labels" if output == "argmax" else "logits",
+                dtype="int64" if output == "argmax" else "float32",
+            ),
+        ),
+    )
+    onnx.save(graph, str(path))
     return path
 
 

@@ -279,8 +279,8 @@ def load_frame(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Decode one frame and resize it to ``size`` (height, width); ``None`` keeps the original.
 
-    The image uses area averaging when shrinking (no aliasing on the 2.5× Kamino reduction) and
-    bilinear when enlarging; the label uses nearest neighbour so class ids never blend.
+    The image as :func:`resize_image` does it; the label by nearest neighbour so class ids
+    never blend.
     """
     decoded = read_labelme(frame.path, label_map)
     image, label = decoded.image, decoded.label
@@ -289,11 +289,20 @@ def load_frame(
     height, width = _check_size(size)
     if (height, width) == image.shape[:2]:
         return image, label
+    label = cv2.resize(label, (width, height), interpolation=cv2.INTER_NEAREST)
+    return resize_image(image, (height, width)), label
+
+
+def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """A camera frame at ``size`` (height, width), resampled as every frame the models saw was:
+    area averaging when shrinking (no aliasing on the 2.5× Kamino reduction), bilinear when
+    enlarging."""
+    height, width = size
+    if (height, width) == image.shape[:2]:
+        return image
     shrinking = height <= image.shape[0] and width <= image.shape[1]
     interpolation = cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
-    image = cv2.resize(image, (width, height), interpolation=interpolation)
-    label = cv2.resize(label, (width, height), interpolation=cv2.INTER_NEAREST)
-    return image, label
+    return cv2.resize(image, (width, height), interpolation=interpolation)
 
 
 def normalise(image: np.ndarray) -> np.ndarray:

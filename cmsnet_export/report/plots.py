@@ -20,23 +20,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from ..data.labelme import CLASSES as CLASS_NAMES
+from ..render import PALETTE, colourise, disagreement
 
-#: The colour each class (in label order, as in the reader) is drawn in (RGB 0–255).
-PALETTE: np.ndarray = np.array(
-    [
-        (40, 40, 40),  # background: dark grey, so classes stand out against it
-        (128, 64, 128),  # road: the Cityscapes purple people recognise
-        (0, 0, 142),  # car
-        (220, 20, 60),  # person
-        (0, 60, 100),  # truck
-        (0, 160, 160),  # bus
-        (250, 170, 30),  # cone
-        (119, 11, 32),  # motorcycle
-        (120, 200, 60),  # animal
-        (255, 0, 230),  # bicycle
-    ],
-    dtype=np.uint8,
-)
 REFERENCE_COLOUR = "#7f8c9a"
 ARTIFACT_COLOUR = "#1f77b4"
 _SVG_PROLOGUE = re.compile(r"^.*?(?=<svg)", re.S)
@@ -179,23 +164,6 @@ def layer_macs(report: Mapping[str, Any], top: int = 30) -> Figure | None:
     ax.grid(axis="x", alpha=0.3)
     ax.set_axisbelow(True)
     return fig
-
-
-def colourise(labels: np.ndarray) -> np.ndarray:
-    """H×W class ids → H×W×3 uint8 RGB; ids outside the palette (ignore labels) are white."""
-    ids = np.asarray(labels).astype(np.int64)
-    out = np.full((*ids.shape, 3), 255, dtype=np.uint8)
-    valid = (ids >= 0) & (ids < len(PALETTE))
-    out[valid] = PALETTE[ids[valid]]
-    return out
-
-
-def disagreement(image: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The image dimmed to grey with pixels where ``a`` ≠ ``b`` in bright red."""
-    grey = (image.astype(np.float32).mean(axis=2, keepdims=True) * 0.4).astype(np.uint8)
-    out = np.repeat(grey, 3, axis=2)
-    out[np.asarray(a) != np.asarray(b)] = (255, 30, 30)
-    return out
 
 
 def example_strip(

@@ -18,7 +18,8 @@ import onnx
 from onnxruntime.quantization import CalibrationDataReader
 from pydantic import Field
 
-from ..data.kamino import Frame, normalise_batch
+from ..artefact_metadata import InputSpec, prepare_input
+from ..data.kamino import Frame
 from ..errors import RecipeError
 from .base import StepConfig
 
@@ -139,9 +140,9 @@ class FrameReader(CalibrationDataReader):
     """Feeds camera frames to ONNX Runtime one at a time, in the graph's own input format.
 
     One frame per batch because the exported graphs usually have a static batch of 1 (what
-    TensorRT prefers). A float input gets the CMSNet normalisation (x/127.5 − 1, NCHW) through
-    :func:`normalise_batch`, the same code evaluation uses; a uint8 input (export with
-    ``input: uint8_nhwc``) gets the frames as they are, since the graph normalises itself.
+    TensorRT prefers). The graph's input dtype says which export ``input:`` it has, and the
+    frames go through :func:`prepare_input`, the same code every runtime wrapper uses (a float
+    input gets x/127.5 − 1 NCHW, a uint8 NHWC input the bytes, since the graph normalises).
     ``rewind`` lets one reader serve calibration, SQNR and bias correction in turn.
     """
 
@@ -154,6 +155,7 @@ class FrameReader(CalibrationDataReader):
         inp = inputs[0]
         self.input_name = inp.name
         self.uint8_input = inp.type.tensor_type.elem_type == onnx.TensorProto.UINT8
+        self.spec = InputSpec.of("uint8_nhwc" if self.uint8_input else "float_nchw")
         if images.ndim != 4 or images.shape[3] != 3 or images.dtype != np.uint8:
             raise RecipeError(
                 f"calibration images must be N×H×W×3 uint8, got {images.dtype} {images.shape}"
@@ -172,9 +174,7 @@ class FrameReader(CalibrationDataReader):
         return len(self.images)
 
     def batch(self, i: int) -> dict[str, np.ndarray]:
-        image = self.images[i : i + 1]
-        data = np.ascontiguousarray(image) if self.uint8_input else normalise_batch(image)
-        return {self.input_name: data}
+        return {self.input_name: prepare_input(self.images[i : i + 1], self.spec)}
 
     def get_next(self) -> dict[str, np.ndarray] | None:
         if self._next >= len(self.images):
@@ -188,7 +188,11 @@ class FrameReader(CalibrationDataReader):
     def subset(self, start: int, stop: int) -> FrameReader:
         """A reader over frames ``start:stop`` (one frame at a time bounds per-tensor dumps)."""
         clone = object.__new__(FrameReader)
-        clone.input_name, clone.uint8_input = self.input_name, self.uint8_input
+        clone.input_name, clone.uint8_input, clone.spec = (
+            self.input_name,
+            self.uint8_input,
+            self.spec,
+        )
         clone.images, clone._next = self.images[start:stop], 0
         return clone
 

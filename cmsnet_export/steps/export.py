@@ -15,6 +15,14 @@ import torch
 from pydantic import Field
 from torch import nn
 
+from ..artefact_metadata import (
+    ArtefactMetadata,
+    InputSpec,
+    OutputSpec,
+    class_specs,
+    package_version,
+    set_metadata,
+)
 from ..errors import RecipeError
 from ..onnx_graph import io_description, op_counts
 from .base import StepConfig, StepContext, StepResult
@@ -52,6 +60,27 @@ def _set_output_shape(graph: onnx.ModelProto, shape: list[int], dynamic_batch: b
             dim.dim_param = "batch"
         else:
             dim.dim_value = size
+
+
+def _metadata(
+    model: nn.Module, config: ExportConfig, ctx: StepContext, output: str, graph: onnx.ModelProto
+) -> ArtefactMetadata:
+    """What the graph itself cannot say: normalisation, class meanings, output kind and stride."""
+    arrangement = model.config
+    stride = (8 if arrangement.shortcut else arrangement.output_stride) if model.low_res else 1
+    h, w = ctx.input_size
+    return ArtefactMetadata(
+        arrangement=arrangement.name,
+        classes=class_specs(ctx.class_names),
+        input=InputSpec.of(config.input, height=h, width=w),
+        output=OutputSpec(
+            name=output,
+            kind={"softmax": "probabilities", "logits": "logits", "argmax": "labels"}[model.output],
+            dtype=io_description(graph)["outputs"][0]["dtype"],
+            stride=stride,
+        ),
+        package_version=package_version(),
+    )
 
 
 def apply(config: ExportConfig, ctx: StepContext) -> StepResult:
@@ -95,6 +124,7 @@ def apply(config: ExportConfig, ctx: StepContext) -> StepResult:
         out_shape = list(wrapper(dummy).shape)
     _set_output_shape(graph, out_shape, config.dynamic_batch)
     graph.doc_string = f"CMSNet {model.config.name} exported by cmsnet-export"
+    set_metadata(graph, _metadata(model, config, ctx, output_name, graph))
     onnx.save(graph, str(path))
     onnx.checker.check_model(str(path), full_check=True)
     ctx.onnx_path = path

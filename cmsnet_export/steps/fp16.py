@@ -15,6 +15,7 @@ import onnx
 from onnxconverter_common import float16
 from pydantic import Field
 
+from ..artefact_metadata import update_metadata
 from ..errors import RecipeError
 from ..runtimes import OrtPredictor, to_labels
 from .base import StepConfig, StepContext, StepResult
@@ -118,6 +119,7 @@ def apply(config: Fp16Config, ctx: StepContext) -> StepResult:
             op_block_list=config.op_block_list,
         )
     fixed = _restore_output_types(converted, original) if config.keep_io_types else []
+    update_metadata(converted, precision="fp16")
     onnx.checker.check_model(converted)
     path = ctx.workdir / "model.fp16.onnx"
     onnx.save(converted, str(path))

@@ -53,6 +53,7 @@ from onnxruntime.quantization.registry import QDQRegistry, QLinearOpsRegistry
 from onnxruntime.quantization.shape_inference import quant_pre_process
 from pydantic import Field, field_validator, model_validator
 
+from ..artefact_metadata import Calibration, update_metadata
 from ..errors import RecipeError
 from ..metrics import HEADLINE_CLASSES, ConfusionMatrix, scores
 from ..runtimes import OrtPredictor
@@ -833,6 +834,7 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
     ]
     corrections: dict[str, np.ndarray] = {}
     if config.bias_correction:
+        ctx.log(f"quantize: bias correction of {len(quantized_nodes)} node(s)")
         corrections = measure_bias_corrections(
             model,
             reader,
@@ -850,9 +852,16 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
 
     out = ctx.workdir / "model.int8.onnx"
     run = _Run(model, corrections, reader, settings, config, tmp, out)
+    ctx.log(
+        f"quantize: {config.calibration.method} calibration on {len(calib_frames)} frame(s), "
+        "then int8 QDQ"
+    )
     float_input = run.quantize(user_excluded)
 
     # 3. per-tensor SQNR (always reported; the ranking for the fallback)
+    ctx.log(
+        f"quantize: SQNR of every quantized tensor on {min(SQNR_FRAMES, len(calib_frames))} frame(s)"
+    )
     act = activation_sqnr(float_input, out, reader, tmp, SQNR_FRAMES)
     wts = weight_sqnr(model, quantized_nodes, config.per_channel, settings.weight_symmetric)
     rows: list[dict[str, Any]] = [{"tensor": k, "kind": "activation", **v} for k, v in act.items()]
@@ -900,6 +909,16 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
     )
     int8_model = onnx.load(str(out))
     _drop_unused_opsets(int8_model)
+    update_metadata(
+        int8_model,
+        precision="int8",
+        target=config.target,
+        calibration=Calibration(
+            method=config.calibration.method,
+            frames=len(calib_frames),
+            split=config.calibration.split,
+        ),
+    )
     onnx.save(int8_model, str(out))
     checks["qdq"] = qdq_summary(int8_model)
     checks["op_types_quantized"] = sorted({n.op_type for n in quantized_nodes})
@@ -966,8 +985,10 @@ def _fallback(
             OrtPredictor(run.out, threads=ctx.threads, name="int8"), frames, images, labels, names
         )
 
+    ctx.log(f"quantize: measuring int8 against float on {len(frames)} eval frame(s)")
     current = measure()
     history = [_round_record(0, reference, current)]
+    _log_round(ctx, 0, history[-1], [])
     if acc is None:
         return [], _accuracy_checks(frames, reference, current, None, history)
     ranking = rank_nodes(model, [n for n in quantized_nodes if n.name not in excluded], act, wts)
@@ -998,7 +1019,19 @@ def _fallback(
         run.quantize(excluded + [a["node"] for a in auto])
         current = measure()
         history.append(_round_record(len(auto), reference, current))
+        _log_round(ctx, len(history) - 1, history[-1], [a["node"] for a in auto])
     return auto, _accuracy_checks(frames, reference, current, acc, history)
+
+
+def _log_round(ctx: StepContext, i: int, record: dict[str, Any], kept: list[str]) -> None:
+    """One line per budget round, so a long fallback shows what it tried and what it measured."""
+    ctx.log(
+        f"quantize: budget round {i}: "
+        f"{len(kept)} node(s) kept in float{(' (' + ', '.join(kept) + ')') if kept else ''}, "
+        f"mIoU drop {record['miou_drop_pp']:.3f} pp, worst condition "
+        f"{record['worst_condition']} {record['worst_condition_drop_pp']:.3f} pp, "
+        f"pixel agreement {100 * record['pixel_agreement']:.3f} %"
+    )
 
 
 def _accuracy_checks(
