@@ -1,0 +1,242 @@
+"""Hand-off to deployment: the artefact describes itself, predict on own frames/videos, example."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnx
+import pytest
+from conftest import REPO, write_recipe
+
+from cmsnet_export.artefact_metadata import read_metadata
+from cmsnet_export.cli import main
+from cmsnet_export.data.kamino import load_frames, scan_kamino
+from cmsnet_export.data.labelme import CLASSES
+from cmsnet_export.render import PALETTE, colourise
+from cmsnet_export.runtimes import OrtPredictor
+
+BASE = """  - remove: {softmax: argmax, dropout: true}
+  - fuse_bn: {}
+"""
+KINDS = {
+    "fp32": ("  - export: {opset: 17}\n", "model.onnx"),
+    "uint8": ("  - export: {opset: 17, input: uint8_nhwc, labels: uint8}\n", "model.onnx"),
+    "int8": (
+        "  - export: {opset: 17}\n  - quantize: {calibration: {frames: 2, split: train}}\n",
+        "model.int8.onnx",
+    ),
+    "tensorrt": (
+        "  - export: {opset: 17}\n"
+        "  - quantize: {calibration: {frames: 2, split: train}, target: tensorrt}\n",
+        "model.int8.onnx",
+    ),
+    "fp16": ("  - export: {opset: 17}\n  - fp16: {}\n", "model.fp16.onnx"),
+}
+
+
+@pytest.fixture(scope="module")
+def built(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path_factory: pytest.TempPathFactory
+) -> dict[str, Path]:
+    tmp = tmp_path_factory.mktemp("handoff")
+    out = {}
+    for kind, (steps, name) in KINDS.items():
+        recipe = write_recipe(tmp / f"{kind}.yaml", tiny_checkpoint, tiny_data, BASE + steps)
+        main([str(recipe), "--out", str(tmp)])
+        out[kind] = tmp / kind / name
+    return out
+
+
+def test_metadata_round_trip_every_recipe_kind(built: dict[str, Path], tiny_checkpoint: Path):
+    from cmsnet_export.bench import sha256
+
+    expected = {
+        "fp32": ("fp32", None, "float32", "NCHW"),
+        "uint8": ("fp32", None, "uint8", "NHWC"),
+        "int8": ("int8", "onnxruntime", "float32", "NCHW"),
+        "tensorrt": ("int8", "tensorrt", "float32", "NCHW"),
+        "fp16": ("fp16", None, "float32", "NCHW"),
+    }
+    for kind, path in built.items():
+        meta = read_metadata(path)
+        assert meta is not None, kind
+        precision, target, dtype, layout = expected[kind]
+        assert (meta.precision, meta.target, meta.input.dtype, meta.input.layout) == (
+            precision,
+            target,
+            dtype,
+            layout,
+        ), kind
+        assert meta.input.normalisation == ("in the graph" if kind == "uint8" else "x / 127.5 - 1")
+        assert (meta.input.height, meta.input.width) == (65, 97)
+        assert meta.arrangement == "CM3" and meta.class_names == list(CLASSES)
+        assert meta.classes[1].colour == tuple(PALETTE[1])
+        assert meta.output.kind == "labels" and meta.output.stride == 1
+        assert meta.output.dtype == ("uint8" if kind == "uint8" else "int64")
+        assert meta.recipe is not None and meta.recipe.name == kind
+        assert meta.checkpoint is not None and meta.checkpoint.sha256 == sha256(tiny_checkpoint)
+        if precision == "int8":
+            assert meta.calibration is not None
+            assert (meta.calibration.frames, meta.calibration.split) == (2, "train")
+        else:
+            assert meta.calibration is None
+        # only our entries: no onnxsim removed-node lists, no quantizer bookkeeping
+        keys = [p.key for p in onnx.load(str(path), load_external_data=False).metadata_props]
+        assert keys and all(k.startswith("cmsnet.") for k in keys), keys
+        report = json.loads((path.parent / "report.json").read_text())
+        assert report["files"][path.name]["sha256"] == sha256(path)  # hashed after stamping
+
+
+def test_describe(built: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    main(["describe", str(built["int8"]), "--json"])
+    result = json.loads(capsys.readouterr().out)
+    assert result["metadata"]["precision"] == "int8"
+    # the onnxruntime preset keeps the stem in float: one float island, the rest int8
+    assert result["conv_precision"]["float island"] >= 1 and result["conv_precision"]["int8"] > 10
+    assert result["convs"][next(iter(result["convs"]))] == "float island"
+    assert result["macs"] > 0 and result["bytes"] == built["int8"].stat().st_size
+    main(["describe", str(built["fp16"]), "--json"])
+    fp16 = json.loads(capsys.readouterr().out)
+    assert set(fp16["conv_precision"]) == {"fp16"}
+    main(["describe", str(built["uint8"])])
+    text = capsys.readouterr().err  # the console writes to stderr
+    assert "uint8 NHWC RGB 65×97, normalisation: in the graph" in text
+
+
+def _bare(path: Path, out: Path) -> Path:
+    model = onnx.load(str(path))
+    del model.metadata_props[:]
+    onnx.save(model, str(out))
+    return out
+
+
+def test_onnx_without_metadata_names_the_options(
+    built: dict[str, Path], tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bare = _bare(built["uint8"], tmp_path / "bare.onnx")
+    for command in (
+        ["eval", str(bare), "--data", str(tiny_data)],
+        ["check", str(bare), "--data", str(tiny_data), "--frames", "1"],
+        ["predict", str(bare), str(tiny_data), "--out", str(tmp_path / "p")],
+    ):
+        with pytest.raises(SystemExit) as exc:
+            main(command)
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert f"error: {bare}: the ONNX file carries no cmsnet-export metadata" in err
+        assert "--input-format" in err and "Traceback" not in err
+    # with the options it runs, and gives what the artefact with metadata gives
+    main(["eval", str(bare), "--data", str(tiny_data), "--json", "--input-format", "uint8_nhwc"])
+    with_options = json.loads(capsys.readouterr().out)
+    main(["eval", str(built["uint8"]), "--data", str(tiny_data), "--json"])
+    assert json.loads(capsys.readouterr().out)["miou"] == with_options["miou"]
+
+
+def test_predict_on_real_kamino_frames(
+    built: dict[str, Path], kamino_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "pred"
+    main(["predict", str(built["int8"]), str(kamino_root), "--out", str(out), "--overlay"])
+    frames = scan_kamino(kamino_root).frames
+    summary = json.loads((out / "predict.json").read_text())
+    assert summary["frames"] == len(frames) and not summary["failed"]
+    first = frames[0]
+    rel = first.path.relative_to(kamino_root).with_suffix("")
+    labels_png = cv2.cvtColor(cv2.imread(str(out / f"{rel}.labels.png")), cv2.COLOR_BGR2RGB)
+    overlay_png = cv2.imread(str(out / f"{rel}.overlay.png"))
+    _, images, _ = load_frames([first], None)
+    assert labels_png.shape[:2] == overlay_png.shape[:2] == images.shape[1:3]  # source size
+    # the label PNG is the package's predictor at the model size, upsampled to the frame
+    small = cv2.resize(images[0], (97, 65), interpolation=cv2.INTER_AREA)
+    ours = OrtPredictor(built["int8"], threads=1)(small[None])[0]
+    h, w = images.shape[1:3]
+    expected = cv2.resize(ours.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
+    assert np.array_equal(labels_png, colourise(expected))
+
+
+def test_predict_folder_with_a_broken_image(
+    built: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder = tmp_path / "shots"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(2):
+        cv2.imwrite(str(folder / f"ok{i}.png"), rng.integers(0, 255, (90, 140, 3), dtype=np.uint8))
+    (folder / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 not really a jpeg")
+    out = tmp_path / "pred"
+    with pytest.raises(SystemExit) as exc:
+        main(["predict", str(built["fp32"]), str(folder), "--out", str(out)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert f"warning: {folder / 'broken.jpg'}: cannot be read as an image" in err
+    assert "1 input(s) could not be read" in err
+    assert sorted(p.name for p in out.glob("*.png")) == ["ok0.labels.png", "ok1.labels.png"]
+    assert not list(out.glob(".*"))  # nothing half-written
+
+
+def test_predict_video_and_compare(
+    built: dict[str, Path], kamino_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    frames = scan_kamino(kamino_root).frames[:3]
+    _, images, _ = load_frames(frames, (120, 192))
+    video = tmp_path / "drive.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 12.0, (192, 120))
+    for image in [*images, *images]:
+        writer.write(cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    writer.release()
+    out = tmp_path / "pred"
+    args = ["predict", str(built["int8"]), str(video), "--out", str(out), "--video"]
+    main([*args, "--compare", str(built["fp32"])])
+    result = cv2.VideoCapture(str(out / "drive.overlay.mp4"))
+    assert result.get(cv2.CAP_PROP_FPS) == pytest.approx(12.0)
+    count, first = 0, None
+    while True:
+        ok, frame = result.read()
+        if not ok:
+            break
+        first = frame if first is None else first
+        count += 1
+    assert count == 6 and first is not None and first.shape[:2] == (120, 3 * 192)  # A | B | diff
+    summary = json.loads((out / "predict.json").read_text())
+    assert summary["frames"] == 6 and 0.5 < summary["agreement"]["drive"] <= 1.0
+
+
+def test_example_script_without_the_package(
+    built: dict[str, Path], kamino_root: Path, tmp_path: Path
+) -> None:
+    """examples/deploy_onnxruntime.py in a Python where cmsnet_export cannot be imported."""
+    script = REPO / "examples" / "deploy_onnxruntime.py"
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+    probe = subprocess.run(
+        [sys.executable, "-I", "-c", "import cmsnet_export"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert probe.returncode != 0 and "No module named 'cmsnet_export'" in probe.stderr
+    frame = scan_kamino(kamino_root).frames[0]
+    _, images, _ = load_frames([frame], None)
+    camera = tmp_path / "camera.png"
+    cv2.imwrite(str(camera), cv2.cvtColor(images[0], cv2.COLOR_RGB2BGR))
+    for kind in ("int8", "uint8"):
+        out = tmp_path / f"{kind}.png"
+        run = subprocess.run(
+            [sys.executable, "-I", str(script), str(built[kind]), str(camera), str(out)],
+            cwd=tmp_path,
+            env=env,
+            capture_output=True,
+            text=True,
+        )
+        assert run.returncode == 0, run.stderr
+        got = cv2.cvtColor(cv2.imread(str(out)), cv2.COLOR_BGR2RGB)
+        # eval's labels: the frame at the model size through the package's predictor
+        _, small, _ = load_frames([frame], (65, 97))
+        expected = OrtPredictor(built[kind], threads=1)(small)[0]
+        assert np.array_equal(got, colourise(expected)), kind
