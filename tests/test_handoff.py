@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-import os
+import site
 import subprocess
 import sys
 from pathlib import Path
@@ -202,9 +202,11 @@ def test_predict_video_and_compare(
             break
         first = frame if first is None else first
         count += 1
-    assert count == 6 and first is not None and first.shape[:2] == (120, 3 * 192)  # A | B | diff
+    assert (
+        count == 2 * len(images) and first is not None and first.shape[:2] == (120, 3 * 192)
+    )  # A | B | diff
     summary = json.loads((out / "predict.json").read_text())
-    assert summary["frames"] == 6 and 0.5 < summary["agreement"]["drive"] <= 1.0
+    assert summary["frames"] == 2 * len(images) and 0.5 < summary["agreement"]["drive"] <= 1.0
 
 
 def test_example_script_without_the_package(
@@ -212,14 +214,20 @@ def test_example_script_without_the_package(
 ) -> None:
     """examples/deploy_onnxruntime.py in a Python where cmsnet_export cannot be imported."""
     script = REPO / "examples" / "deploy_onnxruntime.py"
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
-    probe = subprocess.run(
-        [sys.executable, "-I", "-c", "import cmsnet_export"],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
+    # isolated (-I: no PYTHONPATH, no user site, not the cwd) and without site's .pth files (-S),
+    # which is where the editable install of cmsnet_export lives; numpy, onnxruntime and OpenCV
+    # come from the site-packages folders themselves
+    boot = (
+        f"import sys, runpy; sys.path += {site.getsitepackages()!r}; "
+        "sys.argv = sys.argv[1:]; runpy.run_path(sys.argv[0], run_name='__main__')"
     )
+
+    def isolated(*args: str) -> subprocess.CompletedProcess[str]:
+        command = [sys.executable, "-I", "-S", "-c", boot, *args]
+        return subprocess.run(command, cwd=tmp_path, capture_output=True, text=True)
+
+    (tmp_path / "probe.py").write_text("import cmsnet_export\n")
+    probe = isolated(str(tmp_path / "probe.py"))
     assert probe.returncode != 0 and "No module named 'cmsnet_export'" in probe.stderr
     frame = scan_kamino(kamino_root).frames[0]
     _, images, _ = load_frames([frame], None)
@@ -227,13 +235,7 @@ def test_example_script_without_the_package(
     cv2.imwrite(str(camera), cv2.cvtColor(images[0], cv2.COLOR_RGB2BGR))
     for kind in ("int8", "uint8"):
         out = tmp_path / f"{kind}.png"
-        run = subprocess.run(
-            [sys.executable, "-I", str(script), str(built[kind]), str(camera), str(out)],
-            cwd=tmp_path,
-            env=env,
-            capture_output=True,
-            text=True,
-        )
+        run = isolated(str(script), str(built[kind]), str(camera), str(out))
         assert run.returncode == 0, run.stderr
         got = cv2.cvtColor(cv2.imread(str(out)), cv2.COLOR_BGR2RGB)
         # eval's labels: the frame at the model size through the package's predictor
