@@ -161,7 +161,8 @@ def predict(
     out_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     with progress_bar() as bar:
-        task = bar.add_task("predicting", total=None, info="")
+        stills = sum(not s.video for s in sources)
+        task = bar.add_task("predicting", total=stills or None, info="")
         for source in sources:
             try:
                 if source.video:
@@ -243,7 +244,8 @@ def _predict_video(
     tmp = final.with_name(f".{final.stem}.tmp.mp4")
     writer = None
     seen, agree = 0, 0.0
-    bar.update(task, total=result.frames + count if count else None)
+    total = next(t.total for t in bar.tasks if t.id == task) or 0
+    bar.update(task, total=total + count if count else None)
     started = time.perf_counter()
     try:
         for i, image in enumerate(frames):
