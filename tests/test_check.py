@@ -235,10 +235,10 @@ def test_runtime_that_cannot_load_the_artefact_fails_the_check(
 
     real = chk.make_predictor
 
-    def make(name: str, path: Path, threads: int) -> object:
+    def make(name: str, path: Path, threads: int, metadata: object = None) -> object:
         if name == "openvino-cpu":
             raise CmsnetError("OpenVINO cannot compile the model: unsupported op", path)
-        return real(name, path, threads)
+        return real(name, path, threads, metadata)  # type: ignore[arg-type]
 
     present = dict.fromkeys(chk.RUNTIMES, "not here") | {REFERENCE: None, "openvino-cpu": None}
     monkeypatch.setattr(chk, "available_runtimes", lambda: present)
