@@ -37,7 +37,9 @@ class DataRef(_Strict):
     eval_split: str = "test"
     eval_frames: int | None = Field(None, ge=1, description="use at most this many eval frames")
     strict: bool = Field(False, description="a corrupt frame is an error instead of a warning")
-    sample_frames: int = Field(120, ge=1, description="frames of the built-in sample")
+    sample_frames: int = Field(
+        240, ge=1, description="frames of the built-in sample (val and test: ≥ 6 per condition)"
+    )
     sample_seed: int = Field(1, description="1: not the seed the shipped checkpoints trained on")
 
 

@@ -630,3 +630,35 @@ def test_reader_raises_only_data_error(tmp_path: Path, content: bytes) -> None:
         assert err.path == str(path)
     else:
         assert frame.label.shape == frame.image.shape[:2]
+
+
+EVAL_TAGS = ("day", "evening", "night", "rain", "dusty", "off-road", "unpaved", "paved")
+
+
+def test_builtin_sample_holds_every_condition_in_val_and_test(tmp_path: Path) -> None:
+    """The recipes' default sample, as the reader counts it: a budget fitted on val and reported
+    on test sees ≥ 6 frames of every condition and terrain in each (the plan does not depend on
+    the frame size, so a small rendering of the same plan is read back)."""
+    from cmsnet_export.data.synth import MIN_EVAL_FRAMES, _plan
+    from cmsnet_export.recipe import DataRef
+
+    ref = DataRef()
+    root = generate(
+        tmp_path / "s",
+        frames=ref.sample_frames,
+        seed=ref.sample_seed,
+        size=(48, 64),
+        progress=False,
+    )
+    counts = scan_kamino(root).counts()["split_tag"]
+    for split in ("val", "test"):
+        assert min(counts[split].get(t, 0) for t in EVAL_TAGS) >= MIN_EVAL_FRAMES, counts[split]
+    assert counts["train"]["day"] > counts["test"]["day"] > counts["val"]["day"]
+    # not one lucky seed: the plan guarantees it for any seed at this size
+    for seed in range(10):
+        per_split: dict[str, dict[str, int]] = {"val": {}, "test": {}, "train": {}}
+        for seq in _plan(ref.sample_frames, seed):
+            for tag in (seq.condition, seq.terrain, *(("dusty",) if seq.dusty else ())):
+                per_split[seq.split][tag] = per_split[seq.split].get(tag, 0) + seq.length
+        for split in ("val", "test"):
+            assert min(per_split[split].get(t, 0) for t in EVAL_TAGS) >= MIN_EVAL_FRAMES, seed

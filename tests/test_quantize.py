@@ -100,10 +100,11 @@ def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 @pytest.fixture(scope="module")
 def dataset(models: dict[str, Path]) -> dict:
-    """8 train frames (all conditions, some dusty), 3 test frames; labels = float predictions."""
-    frames = [_frame(i, "train", CONDITIONS[i % 4], dusty=i % 3 == 0) for i in range(8)] + [
-        _frame(100 + i, "test", CONDITIONS[i % 4]) for i in range(3)
-    ]
+    """8 train frames (all conditions, some dusty), 3 val and 3 test frames; labels = float
+    predictions."""
+    frames = [_frame(i, "train", CONDITIONS[i % 4], dusty=i % 3 == 0) for i in range(8)]
+    frames += [_frame(80 + i, "val", CONDITIONS[i % 4]) for i in range(3)]
+    frames += [_frame(100 + i, "test", CONDITIONS[i % 4]) for i in range(3)]
     rng = np.random.default_rng(0)
     images = {f.rel: rng.integers(0, 256, (*SIZE, 3), dtype=np.uint8) for f in frames}
     session = ort.InferenceSession(str(models["argmax"]), providers=["CPUExecutionProvider"])
@@ -417,16 +418,44 @@ def test_accuracy_fallback_excludes_nodes_until_the_budget_holds(
         accuracy={"max_miou_drop": 0.0, "max_excluded": 20, "method": "sqnr"},
     )
     accuracy = result.checks["accuracy"]
-    assert accuracy["rounds"][0]["miou_drop_pp"] > 0.0  # quantizing the head did cost labels
-    assert accuracy["miou_drop_pp"] <= 0.0
+    fitted, reported = accuracy["fitted"], accuracy["reported"]
+    assert fitted["rounds"][0]["miou_drop_pp"] > 0.0  # quantizing the head did cost labels
+    assert fitted["miou_drop_pp"] <= 0.0 and fitted["holds"] is True
     assert accuracy["reference"] == "float ONNX"
+    # fitted on the val frames, reported on the test frames, never the same frame
+    val = [f.rel for f in dataset["frames"] if f.split == "val"]
+    test = [f.rel for f in dataset["frames"] if f.split == "test"]
+    assert (fitted["split"], fitted["frames"]) == ("val", val)
+    assert (reported["split"], reported["frames"]) == ("test", test)
+    assert reported["holds"] is (not reported["missed"])
+    assert reported["holds"] is (reported["miou_drop_pp"] <= 0.0)
     excluded = result.checks["excluded"]
     assert excluded[0]["pattern"] == "/backbone/*" and len(excluded[0]["nodes"]) > 50
     auto = excluded[1:]
     assert auto and all(isinstance(e["sqnr_db"], float) and e["reason"] for e in auto)
     assert all(not e["node"].startswith("/backbone/") for e in auto)
-    assert len(accuracy["rounds"]) >= 2
+    assert len(fitted["rounds"]) >= 2
     assert f"{len(auto) + len(excluded[0]['nodes'])} node(s) kept in float" in result.summary
+
+
+def test_budget_refuses_to_fit_on_the_eval_split(tmp_path: Path, dataset: dict, models) -> None:
+    with pytest.raises(RecipeError, match=r"accuracy\.split is 'test', the eval split"):
+        _quantize(
+            tmp_path, dataset, models["argmax"], accuracy={"max_miou_drop": 1, "split": "test"}
+        )
+    with pytest.raises(RecipeError, match="split 'nope' has no frames to fit"):
+        _quantize(
+            tmp_path, dataset, models["argmax"], accuracy={"max_miou_drop": 1, "split": "nope"}
+        )
+    # calibration may not draw on the frames the budget is fitted on either
+    with pytest.raises(RecipeError, match=r"calibration\.split is 'val', the split the accuracy"):
+        _quantize(
+            tmp_path,
+            dataset,
+            models["argmax"],
+            calibration={"frames": 4, "split": "val"},
+            accuracy={"max_miou_drop": 1},
+        )
 
 
 # ------------------------------------------------------------------ CLE, bias correction, FP16

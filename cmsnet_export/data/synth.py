@@ -29,7 +29,6 @@ from typing import Any
 import cv2
 import numpy as np
 
-from cmsnet_export.data.kamino import split_by_sequence
 from cmsnet_export.data.labelme import (
     polygon_pixels,
     render_order,
@@ -39,7 +38,7 @@ from cmsnet_export.data.labelme import (
 from cmsnet_export.errors import DataError
 
 #: Bumped whenever the same seed would produce different files (cached samples are rebuilt).
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"
 GENERATOR_NAME = "cmsnet_export.data.synth"
 
 #: Share of frames per visibility condition. Evening and night exist only off-road, as in Kamino.
@@ -48,6 +47,8 @@ CONDITION_FRACTIONS: dict[str, float] = {"day": 0.55, "evening": 0.15, "night": 
 DUSTY_FRACTION = 0.2
 VAL_FRACTION = 0.1
 TEST_FRACTION = 0.2
+#: Least frames of each condition in val and in test (when the condition has enough frames).
+MIN_EVAL_FRAMES = 6
 #: Terrain shares of day and rain sequences; off-road (the hard case) dominates as in Kamino.
 TERRAIN_WEIGHTS: dict[str, float] = {"off-road": 0.55, "unpaved": 0.3, "paved": 0.15}
 PLACES: dict[str, tuple[str, ...]] = {
@@ -245,40 +246,81 @@ def _largest_remainder(total: int, shares: dict[str, float]) -> dict[str, int]:
     return out
 
 
+def _split_budgets(count: int) -> dict[str, int]:
+    """Frames of one condition per split: the split fractions, but at least
+    :data:`MIN_EVAL_FRAMES` in val and in test once the condition can afford it for all three
+    splits, so every condition is measured (and fitted) on frames of its own."""
+    share = {
+        "train": 1.0 - VAL_FRACTION - TEST_FRACTION,
+        "val": VAL_FRACTION,
+        "test": TEST_FRACTION,
+    }
+    out = _largest_remainder(count, share)
+    if count >= 3 * MIN_EVAL_FRAMES:
+        for split in ("val", "test"):
+            out[split] = max(out[split], MIN_EVAL_FRAMES)
+        out["train"] = count - out["val"] - out["test"]
+    return out
+
+
+def _cut(count: int, rng: np.random.Generator) -> list[int]:
+    """Sequence lengths summing to ``count``, none shorter than the shortest sequence unless
+    ``count`` itself is."""
+    lengths = []
+    while count > 0:
+        length = int(rng.integers(SEQUENCE_LENGTH[0], SEQUENCE_LENGTH[1] + 1))
+        length = count if count - length < SEQUENCE_LENGTH[0] else length
+        lengths.append(length)
+        count -= length
+    return lengths
+
+
 def _plan(frames: int, seed: int) -> list[_Seq]:
+    """Sequences with condition, split, terrain and dust.
+
+    Splits are drawn per condition (stratified) rather than over all sequences, and in val and
+    test the first two day/rain sequences are unpaved and paved and one day/evening sequence is
+    dusty: an accuracy budget fitted on val and reported on test then sees every condition and
+    terrain in both (off-road is guaranteed by evening and night, which are only off-road).
+    """
     rng = np.random.default_rng([seed, 0])
-    per_condition = _largest_remainder(frames, CONDITION_FRACTIONS)
     seqs: list[_Seq] = []
-    for condition, count in per_condition.items():
-        while count > 0:
-            length = int(rng.integers(SEQUENCE_LENGTH[0], SEQUENCE_LENGTH[1] + 1))
-            length = count if count - length < SEQUENCE_LENGTH[0] // 2 else min(length, count)
-            seqs.append(_Seq(number=0, condition=condition, length=length))
-            count -= length
+    for condition, count in _largest_remainder(frames, CONDITION_FRACTIONS).items():
+        for split, budget in _split_budgets(count).items():
+            for length in _cut(budget, rng):
+                seqs.append(_Seq(number=0, condition=condition, length=length, split=split))
     order = rng.permutation(len(seqs))
     seqs = [seqs[i] for i in order]
     terrains, weights = list(TERRAIN_WEIGHTS), np.array(list(TERRAIN_WEIGHTS.values()))
+    forced = {s: ["unpaved", "paved"] for s in ("val", "test")}
     for n, seq in enumerate(seqs, start=1):
         seq.number = n
         if seq.condition in ("day", "rain"):
-            seq.terrain = terrains[int(rng.choice(len(terrains), p=weights / weights.sum()))]
+            pending = forced.get(seq.split)
+            seq.terrain = (
+                pending.pop(0)
+                if pending
+                else terrains[int(rng.choice(len(terrains), p=weights / weights.sum()))]
+            )
         else:
             seq.terrain = "off-road"
         places = PLACES[seq.terrain]
         seq.place = places[int(rng.integers(len(places)))]
         seq.first_index = int(rng.integers(1, 600))
-    # Dust comes in episodes: whole sequences, chosen until the share is reached.
+    # Dust comes in episodes: whole sequences, one in each of val and test, then chosen until
+    # the share is reached.
     dusty_pool = [s for s in seqs if s.condition in ("day", "evening")]
+    for split in ("val", "test"):
+        candidates = [s for s in dusty_pool if s.split == split]
+        if candidates:
+            candidates[int(rng.integers(len(candidates)))].dusty = True
     target = DUSTY_FRACTION * sum(s.length for s in dusty_pool)
-    dusty = 0
+    dusty = sum(s.length for s in dusty_pool if s.dusty)
     for i in rng.permutation(len(dusty_pool)):
         seq = dusty_pool[i]
-        if dusty + seq.length / 2 <= target:
+        if not seq.dusty and dusty + seq.length / 2 <= target:
             seq.dusty = True
             dusty += seq.length
-    splits = split_by_sequence({s.name: s.length for s in seqs}, seed, VAL_FRACTION, TEST_FRACTION)
-    for seq in seqs:
-        seq.split = splits[seq.name]
     return seqs
 
 
@@ -301,7 +343,7 @@ def _summary(plan: Sequence[_Seq], rows: Sequence[tuple[str, str, str, str]]) ->
             "val": VAL_FRACTION,
             "test": TEST_FRACTION,
         },
-        "split_by": "sequence",
+        "split_by": "sequence, stratified by condition",
         "sequences": len(plan),
         "counts": {
             "condition": count(1),

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from . import plots
-from .markdown import num, pct
+from .markdown import budget_table, float_nodes, frame_lists, num, pct
 
 CSS = """
 :root { --fg: #1d2330; --muted: #5b6475; --line: #d9dde5; --accent: #1f77b4; --bad: #b3261e;
@@ -174,6 +174,26 @@ def _accuracy_tables(acc: Mapping[str, Any]) -> str:
     )
 
 
+def _budget_html(report: Mapping[str, Any]) -> str:
+    budget = budget_table(dict(report))
+    kept = float_nodes(dict(report))
+    out = ""
+    if budget is not None:
+        header, rows, warnings = budget
+        out += "<h2>Accuracy budget (int8 vs float ONNX)</h2>" + table_html(
+            header, [[c.replace("**", "") for c in r] for r in rows]
+        )
+        out += "".join(f'<p class="warning"><strong>{esc(w)}</strong></p>' for w in warnings)
+        out += "".join(f'<p class="muted">{esc(line)}</p>' for line in frame_lists(dict(report)))
+    if kept:
+        out += (
+            "<h2>Kept in float</h2><ul>"
+            + "".join(f"<li>{esc(k.replace('`', ''))}</li>" for k in kept)
+            + "</ul>"
+        )
+    return out
+
+
 def _examples_html(
     examples: tuple[np.ndarray, np.ndarray, Mapping[str, Any]] | None, limit: int
 ) -> str:
@@ -227,6 +247,7 @@ def render_html(
     )
     parts += ["<h2>Latency</h2>", _latency_table(lat)]
     parts.append(_accuracy_tables(acc))
+    parts.append(_budget_html(report))
     examples_limit = int(((report.get("recipe") or {}).get("report") or {}).get("examples") or 4)
     parts.append(_examples_html(examples, examples_limit))
     parts.append("<h2>Where the compute goes</h2>")

@@ -20,6 +20,70 @@ def table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
+def budget_table(report: dict[str, Any]) -> tuple[list[str], list[list[str]], list[str]] | None:
+    """The quantizer's accuracy budget on the split it was fitted on and on the eval split it was
+    reported on (header, rows, warnings), or None when no step measured one.
+
+    Both are shown because a budget that holds only where it was fitted was not met: the eval
+    split is the one no search saw. Shared by report.md and report.html.
+    """
+    acc = next(
+        (s["checks"]["accuracy"] for s in report["steps"] if "accuracy" in s.get("checks", {})),
+        None,
+    )
+    if acc is None:
+        return None
+    rows, warnings = [], []
+    for role, part in (("fitted on", acc.get("fitted")), ("reported on", acc.get("reported"))):
+        if part is None:
+            continue
+        worst = part["worst_condition"]
+        holds = {True: "yes", False: "**no**", None: "no budget"}[part["holds"]]
+        rows.append(
+            [
+                role,
+                part["split"],
+                str(len(part["frames"])),
+                num(part["miou_drop_pp"], ".3f"),
+                f"{worst['condition']} {num(worst['drop_pp'], '.3f')}",
+                pct(part["pixel_agreement"], 3),
+                holds,
+            ]
+        )
+        if part["holds"] is False:
+            warnings.append(
+                f"The budget holds on the {acc['fitted']['split']} frames it was fitted on but "
+                f"NOT on the {part['split']} frames it is reported on: {'; '.join(part['missed'])}."
+            )
+    header = ["", "split", "frames", "mIoU drop pp", "worst condition pp", "agreement %", "holds"]
+    return header, rows, warnings
+
+
+def float_nodes(report: dict[str, Any]) -> list[str]:
+    """Every node the quantizer left in float, with why (shared by report.md and report.html)."""
+    out = []
+    for step in report["steps"]:
+        for e in step.get("checks", {}).get("excluded", []):
+            what = e.get("node") or f"{e['pattern']} ({len(e.get('nodes', []))} nodes)"
+            sqnr = f", SQNR {e['sqnr_db']} dB" if e.get("sqnr_db") is not None else ""
+            out.append(f"`{what}`: {e['reason']}{sqnr}")
+    return out
+
+
+def frame_lists(report: dict[str, Any]) -> list[str]:
+    """Which frames the budget was fitted on and which it was reported on (for traceability)."""
+    acc = next(
+        (s["checks"]["accuracy"] for s in report["steps"] if "accuracy" in s.get("checks", {})),
+        None,
+    )
+    out = []
+    for role in ("fitted", "reported"):
+        part = (acc or {}).get(role)
+        if part:
+            out.append(f"{role} on {part['split']}: " + ", ".join(part["frames"]))
+    return out
+
+
 def render_markdown(report: dict[str, Any]) -> str:
     acc, lat, model = report["accuracy"], report["latency"], report["model"]
     art1 = lat["artifact"].get("1", {})
@@ -77,6 +141,15 @@ def render_markdown(report: dict[str, Any]) -> str:
             ]
         )
     out.append(table(["condition", "frames", "reference", "artifact", "drop pp"], rows))
+    budget = budget_table(report)
+    if budget is not None:
+        header, rows, warnings = budget
+        out += ["", "## Accuracy budget (int8 vs float ONNX)", "", table(header, rows)]
+        out += [f"\n**{w}**" for w in warnings]
+        out += ["", *[f"- {line}" for line in frame_lists(report)]]
+    kept = float_nodes(report)
+    if kept:
+        out += ["", "## Kept in float", "", *[f"- {k}" for k in kept]]
     out += ["", "## Accuracy per class (IoU %)", ""]
     rows = [
         [name, pct(r["iou"]), pct(acc["artifact"]["per_class"][name]["iou"]), pct(r["acc"])]

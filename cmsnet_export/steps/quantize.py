@@ -15,9 +15,11 @@ need differs, hence presets:
 - ``openvino``: QDQ with symmetric int8 weights (what its int8 kernels use).
 
 The int8 graph is always scored against the float ONNX graph (not the PyTorch reference: the
-question is what quantization itself cost) on the eval frames. With ``accuracy`` set, while the
-mIoU drop exceeds the budget the most sensitive nodes are kept in float, a batch at a time, and
-the step fails with the numbers if ``max_excluded`` nodes are not enough. Node names (for
+question is what quantization itself cost). With ``accuracy`` set, while the budget is missed on
+frames of ``accuracy.split`` (val) the most sensitive nodes are kept in float, a batch at a time,
+and the step fails with the numbers if ``max_excluded`` nodes are not enough. The search is
+fitted on val and the result then scored on the eval split, which no search saw: a budget chosen
+and judged on the same frames reports the frames' luck, not the quantization's cost. Node names (for
 ``exclude`` too) are those of the graph after ``quant_pre_process``, i.e. the export's names.
 """
 
@@ -53,6 +55,7 @@ from onnxruntime.quantization.registry import QDQRegistry, QLinearOpsRegistry
 from onnxruntime.quantization.shape_inference import quant_pre_process
 from pydantic import Field, field_validator, model_validator
 
+from ..data.kamino import spread
 from ..errors import RecipeError
 from ..metrics import HEADLINE_CLASSES, ConfusionMatrix, scores
 from ..runtimes import OrtPredictor
@@ -92,7 +95,12 @@ class AccuracyConfig(StepConfig):
         ge=0.0, description="allowed mIoU drop vs the float ONNX, in percentage points"
     )
     max_excluded: int = Field(20, ge=0, description="most nodes kept in float before giving up")
-    frames: int | None = Field(None, ge=1, description="eval frames measured on (default: all)")
+    split: str = Field(
+        "val", description="split the fallback search is fitted on (never the eval split)"
+    )
+    frames: int | None = Field(
+        None, ge=1, description="frames of that split measured on, spread over it (default: all)"
+    )
     method: Literal["sqnr", "drop_one"] = Field(
         "sqnr", description="sqnr: rank by per-tensor SQNR; drop_one: measure each candidate"
     )
@@ -786,9 +794,12 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
     checks: dict[str, Any] = {"target": config.target}
     settings = settings_for(config, _opset(onnx.load(str(source), load_external_data=False)))
 
-    # 1. calibration frames (selected before any heavy work: a bad split fails fast)
+    # 1. calibration and fitting frames (selected before any heavy work: a bad split fails fast)
     all_frames = ctx.data.frames if ctx.data is not None else []
-    selected = select_calibration_frames(all_frames, ctx.eval_frames, config.calibration)
+    fit_frames = _fit_frames(config.accuracy, ctx)
+    selected = select_calibration_frames(
+        all_frames, [*ctx.eval_frames, *fit_frames], config.calibration
+    )
     calib_frames, calib_images, _ = ctx.load(selected)
     if len(calib_frames) < config.calibration.frames:
         ctx.log(
@@ -868,7 +879,16 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
     auto: list[dict[str, Any]] = []
     if config.accuracy is not None or ctx.eval_frames:
         auto, accuracy = _fallback(
-            config.accuracy, ctx, run, source, model, quantized_nodes, act, wts, excluded
+            config.accuracy,
+            ctx,
+            fit_frames,
+            run,
+            source,
+            model,
+            quantized_nodes,
+            act,
+            wts,
+            excluded,
         )
         checks["accuracy"] = accuracy
         excluded += [a["node"] for a in auto]
@@ -933,13 +953,50 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
         + (f", {kept} node(s) kept in float" if kept else "")
     )
     if "accuracy" in checks:
-        summary += f", mIoU drop {checks['accuracy']['miou_drop_pp']:.2f} pp vs float ONNX"
+        fitted, reported = checks["accuracy"]["fitted"], checks["accuracy"]["reported"]
+        if fitted is not None:
+            summary += (
+                f", budget fitted on {fitted['split']} ({len(fitted['frames'])} frames): mIoU drop "
+                f"{fitted['miou_drop_pp']:.2f} pp"
+            )
+        summary += (
+            f", on {reported['split']} ({len(reported['frames'])} frames): mIoU drop "
+            f"{reported['miou_drop_pp']:.2f} pp vs float ONNX"
+        )
+        if reported["holds"] is False:
+            summary += f"; BUDGET MISSED on {reported['split']}: {'; '.join(reported['missed'])}"
     return StepResult(summary=summary, checks=checks)
+
+
+def _fit_frames(acc: AccuracyConfig | None, ctx: StepContext) -> list[Any]:
+    """The frames the budget's search is fitted on: ``acc.split``, never an eval frame."""
+    if acc is None:
+        return []
+    eval_splits = sorted({f.split for f in ctx.eval_frames})
+    if acc.split in eval_splits:
+        raise RecipeError(
+            f"quantize.accuracy.split is {acc.split!r}, the eval split; a budget fitted on the "
+            "frames it is reported on reports their luck: fit it on val"
+        )
+    frames = [f for f in (ctx.data.frames if ctx.data is not None else []) if f.split == acc.split]
+    if not frames:
+        raise RecipeError(
+            f"quantize.accuracy: split {acc.split!r} has no frames to fit the budget on"
+        )
+    eval_keys = {f.rel for f in ctx.eval_frames}
+    leaked = sorted(f.rel for f in frames if f.rel in eval_keys)
+    if leaked:
+        raise RecipeError(
+            f"quantize.accuracy: {len(leaked)} frame(s) of split {acc.split!r} are also eval "
+            f"frames ({', '.join(leaked[:5])}); fitting and reporting must be disjoint"
+        )
+    return spread(frames, acc.frames) if acc.frames else frames
 
 
 def _fallback(
     acc: AccuracyConfig | None,
     ctx: StepContext,
+    fit_frames: list[Any],
     run: _Run,
     float_onnx: Path,
     model: onnx.ModelProto,
@@ -948,88 +1005,116 @@ def _fallback(
     wts: dict[str, float],
     excluded: list[str],
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Measure the mIoU drop; with a budget, keep the most sensitive nodes in float until it fits.
-
-    Without ``accuracy`` the drop is only measured (on all eval frames) and reported.
+    """With a budget, keep the most sensitive nodes in float until it holds on ``fit_frames``;
+    then (and without a budget, alone) score the result on the eval frames.
     """
-    frames = ctx.eval_frames[: acc.frames] if acc is not None and acc.frames else ctx.eval_frames
-    if not frames:
+    if not ctx.eval_frames:
         raise RecipeError("quantize.accuracy: there are no eval frames to measure the drop on")
-    frames, images, labels = ctx.load(frames)
     names = list(ctx.class_names)
-    reference = _scores(
-        OrtPredictor(float_onnx, threads=ctx.threads, name="float"), frames, images, labels, names
-    )
 
-    def measure() -> _Measurement:
-        return _scores(
-            OrtPredictor(run.out, threads=ctx.threads, name="int8"), frames, images, labels, names
+    def on(frames: list[Any]) -> Any:
+        frames, images, labels = ctx.load(frames)
+        reference = _scores(
+            OrtPredictor(float_onnx, threads=ctx.threads, name="float"),
+            frames,
+            images,
+            labels,
+            names,
         )
 
-    current = measure()
-    history = [_round_record(0, reference, current)]
-    if acc is None:
-        return [], _accuracy_checks(frames, reference, current, None, history)
-    ranking = rank_nodes(model, [n for n in quantized_nodes if n.name not in excluded], act, wts)
-    reason = "lowest SQNR"
-    if acc.method == "drop_one" and _violations(acc, reference, current):
-        ranking, reason = (
-            _drop_one(acc, run, excluded, ranking, measure, reference),
-            "drop-one gain",
-        )
+        def measure() -> _Measurement:
+            int8 = OrtPredictor(run.out, threads=ctx.threads, name="int8")
+            return _scores(int8, frames, images, labels, names)
+
+        return frames, reference, measure
+
     auto: list[dict[str, Any]] = []
-    while missed := _violations(acc, reference, current):
-        if len(auto) >= acc.max_excluded or len(auto) >= len(ranking):
-            limit = (
-                f"max_excluded {acc.max_excluded}"
-                if len(auto) >= acc.max_excluded
-                else "no quantized node left to keep in float"
-            )
-            raise RecipeError(
-                f"quantize.accuracy: {'; '.join(missed)} after keeping {len(auto)} node(s) in "
-                f"float ({limit}) (measured on {len(frames)} eval frames against "
-                f"the float ONNX; int8 mIoU {current.miou * 100:.2f} %, float "
-                f"{reference.miou * 100:.2f} %); kept in float: "
-                + (", ".join(a["node"] for a in auto) or "none")
-            )
-        take = min(acc.batch, acc.max_excluded - len(auto))
-        for entry in ranking[len(auto) : len(auto) + take]:
-            auto.append({**entry, "reason": f"accuracy budget ({reason})"})
-        run.quantize(excluded + [a["node"] for a in auto])
+    fitted = None
+    if acc is not None:
+        frames, reference, measure = on(fit_frames)
         current = measure()
-        history.append(_round_record(len(auto), reference, current))
-    return auto, _accuracy_checks(frames, reference, current, acc, history)
+        history = [_round_record(0, reference, current)]
+        ranking = rank_nodes(
+            model, [n for n in quantized_nodes if n.name not in excluded], act, wts
+        )
+        reason = "lowest SQNR"
+        if acc.method == "drop_one" and _violations(acc, reference, current):
+            ranking, reason = (
+                _drop_one(acc, run, excluded, ranking, measure, reference),
+                "drop-one gain",
+            )
+        while missed := _violations(acc, reference, current):
+            if len(auto) >= acc.max_excluded or len(auto) >= len(ranking):
+                limit = (
+                    f"max_excluded {acc.max_excluded}"
+                    if len(auto) >= acc.max_excluded
+                    else "no quantized node left to keep in float"
+                )
+                raise RecipeError(
+                    f"quantize.accuracy: {'; '.join(missed)} after keeping {len(auto)} node(s) "
+                    f"in float ({limit}) (measured on {len(frames)} {acc.split} frames against "
+                    f"the float ONNX; int8 mIoU {current.miou * 100:.2f} %, float "
+                    f"{reference.miou * 100:.2f} %); kept in float: "
+                    + (", ".join(a["node"] for a in auto) or "none")
+                )
+            take = min(acc.batch, acc.max_excluded - len(auto))
+            for entry in ranking[len(auto) : len(auto) + take]:
+                auto.append(
+                    {**entry, "reason": f"accuracy budget ({reason}, fitted on {acc.split})"}
+                )
+            run.quantize(excluded + [a["node"] for a in auto])
+            current = measure()
+            history.append(_round_record(len(auto), reference, current))
+        fitted = {
+            **_split_record(acc.split, frames, reference, current, acc),
+            "rounds": _rounded(history),
+        }
+    frames, reference, measure = on(ctx.eval_frames)
+    reported = _split_record(frames[0].split, frames, reference, measure(), acc)
+    return auto, {
+        "reference": "float ONNX",
+        "budget": acc.model_dump() if acc is not None else None,
+        "method": acc.method if acc is not None else None,
+        "fitted": fitted,
+        "reported": reported,
+    }
 
 
-def _accuracy_checks(
+def _split_record(
+    split: str,
     frames: list[Any],
-    reference: Any,
-    current: Any,
+    reference: _Measurement,
+    current: _Measurement,
     acc: AccuracyConfig | None,
-    history: list[dict[str, Any]],
 ) -> dict[str, Any]:
+    """One split's scores of the final int8 graph against the float ONNX, and the budget's
+    verdict on them (``holds`` is None without a budget)."""
+    missed = _violations(acc, reference, current) if acc is not None else []
     headline_drop = (
         (reference.miou_headline - current.miou_headline) * 100.0
         if reference.miou_headline is not None and current.miou_headline is not None
         else None
     )
     return {
-        "frames": len(frames),
-        "reference": "float ONNX",
-        "budget_pp": acc.max_miou_drop if acc is not None else None,
-        "budget": acc.model_dump() if acc is not None else None,
-        "pixel_agreement": _agreement(reference, current),
-        "worst_condition": dict(
-            zip(("condition", "drop_pp"), _worst_condition(reference, current), strict=True)
-        ),
+        "split": split,
+        "frames": [f.rel for f in frames],
         "miou_float": reference.miou,
         "miou_int8": current.miou,
         "miou_drop_pp": _drop_pp(reference, current),
         "miou_headline_float": reference.miou_headline,
         "miou_headline_int8": current.miou_headline,
         "miou_headline_drop_pp": headline_drop,
-        "method": acc.method if acc is not None else None,
-        "rounds": _rounded(history),
+        "per_condition_drop_pp": {
+            tag: _r(100.0 * (ref.miou - current.per_condition[tag].miou))
+            for tag, ref in reference.per_condition.items()
+            if ref.miou is not None and current.per_condition[tag].miou is not None
+        },
+        "worst_condition": dict(
+            zip(("condition", "drop_pp"), _worst_condition(reference, current), strict=True)
+        ),
+        "pixel_agreement": _agreement(reference, current),
+        "holds": None if acc is None else not missed,
+        "missed": missed,
     }
 
 
