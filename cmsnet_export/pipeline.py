@@ -8,7 +8,9 @@ that looks like a finished artefact and never destroys the previous one.
 from __future__ import annotations
 
 import copy
+import ctypes
 import datetime as dt
+import errno
 import fcntl
 import json
 import os
@@ -79,18 +81,78 @@ def sigterm_as_interrupt() -> Iterator[None]:
 
 
 def _clean_stale(final: Path) -> None:
-    """Remove temporary folders left by runs that were killed (SIGKILL leaves no chance to clean)."""
+    """Tidy what runs that were killed left (SIGKILL leaves no chance to clean): their temporary
+    folders are removed, and an artefact one moved aside is put back if nothing replaced it."""
     for stale in final.parent.glob(f".{final.name}.tmp-*"):
         pid = stale.name.rsplit("-", 1)[-1]
         if pid.isdigit() and not Path(f"/proc/{pid}").exists():
             shutil.rmtree(stale, ignore_errors=True)
+    for old in final.parent.glob(f".{final.name}.old-*"):
+        pid = old.name.rsplit("-", 1)[-1]
+        if pid.isdigit() and not Path(f"/proc/{pid}").exists():
+            if final.exists():
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(old, final)
+
+
+_AT_FDCWD = -100
+_RENAME_EXCHANGE = 2  # linux/fs.h
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two directories in one step (Linux ``renameat2(RENAME_EXCHANGE)``, through libc:
+    Python's ``os`` has no binding). False where the C library, kernel or filesystem lacks it."""
+    renameat2 = getattr(ctypes.CDLL(None, use_errno=True), "renameat2", None)
+    if renameat2 is None:
+        return False
+    if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP):
+        return False
+    raise OSError(err, os.strerror(err), str(a), None, str(b))
+
+
+#: Test hook (tests/test_reliability.py): when set, a run that replaces an artefact writes this
+#: file and sleeps inside the publishing window, so a test can kill it exactly there. Unset, as in
+#: every normal run, it does nothing.
+PAUSE_IN_PUBLISH = "CMSNET_TEST_PAUSE_IN_PUBLISH"
+
+
+def _pause_for_tests() -> None:
+    marker = os.environ.get(PAUSE_IN_PUBLISH)
+    if marker:
+        Path(marker).write_text(str(os.getpid()))
+        time.sleep(60)
 
 
 def _publish(tmp: Path, final: Path) -> None:
+    """Put the finished ``tmp`` at ``final`` so that ``final`` is, at every instant, either the
+    previous artefact or the new one, whatever kills the run.
+
+    An existing artefact is swapped with ``tmp`` in one atomic exchange (``tmp`` then holds the
+    old one, removed here or, after a SIGKILL, by the next run). It keeps ``final`` a plain
+    folder, unlike a versioned folder behind a symlink, which archivers, ``scp -r`` and target
+    deploy scripts treat differently. Where the filesystem cannot exchange (NFS, old kernels),
+    the old artefact is renamed aside first and put back on an interrupt, or by the next run
+    after a SIGKILL (:func:`_clean_stale`).
+    """
+    if not final.exists():
+        os.replace(tmp, final)
+        return
+    if _exchange(tmp, final):
+        _pause_for_tests()
+        shutil.rmtree(tmp, ignore_errors=True)
+        return
     old = final.parent / f".{final.name}.old-{os.getpid()}"
-    if final.exists():
-        os.replace(final, old)
-    os.replace(tmp, final)
+    os.replace(final, old)
+    try:
+        _pause_for_tests()
+        os.replace(tmp, final)
+    except BaseException:
+        os.replace(old, final)
+        raise
     shutil.rmtree(old, ignore_errors=True)
 
 

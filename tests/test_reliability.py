@@ -101,6 +101,90 @@ def test_kill_during_calibration_publishes_nothing(
         assert not [p for p in out.iterdir() if p.name.startswith(".calib.tmp")]
 
 
+def _publish_window_run(tmp_path: Path, checkpoint: Path, data: Path, out: Path) -> Path:
+    """A first artefact in ``out``, and a second recipe of the same name that differs only in its
+    description, so the folder in place tells which of the two it is."""
+    first = write_recipe(tmp_path / "pub.yaml", checkpoint, data, EXACT)
+    main([str(first), "--out", str(out)])
+    (tmp_path / "second").mkdir()
+    second = write_recipe(tmp_path / "second" / "pub.yaml", checkpoint, data, EXACT)
+    second.write_text(second.read_text() + "description: the second run\n")
+    return second
+
+
+def _complete(folder: Path) -> dict:
+    """The folder's report, after checking every file it lists is there with its sha256."""
+    from cmsnet_export.bench import sha256
+
+    report = json.loads((folder / "report.json").read_text())
+    for name, entry in report["files"].items():
+        assert sha256(folder / name) == entry["sha256"], name
+    return report
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
+def test_kill_inside_the_publishing_window_leaves_a_whole_artefact(
+    sig: signal.Signals, tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    from cmsnet_export.pipeline import PAUSE_IN_PUBLISH
+
+    out = tmp_path / "out"
+    second = _publish_window_run(tmp_path, tiny_checkpoint, tiny_data, out)
+    marker = tmp_path / "in-window"
+    env = {**os.environ, "CMSNET_QUIET": "1", PAUSE_IN_PUBLISH: str(marker)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cmsnet_export", str(second), "--out", str(out)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+    )  # fmt: skip
+    deadline = time.time() + 120
+    while not marker.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert marker.exists(), "the run never reached the publishing window"
+    hidden = [p.name for p in out.iterdir() if p.name.startswith(".pub.")]
+    assert any(".tmp-" in h for h in hidden), hidden  # the old artefact, swapped out
+    proc.send_signal(sig)
+    proc.wait(timeout=60)
+    assert proc.returncode != 0
+    # at no point is there no artefact: the one in place is whole, and it is the new one
+    assert _complete(out / "pub")["recipe"]["description"] == "the second run"
+    left = [p for p in out.iterdir() if p.name.startswith((".pub.tmp", ".pub.old"))]
+    if sig == signal.SIGKILL:
+        assert left, "a SIGKILLed run cannot clean up: its temporary folder should be there"
+        main([str(second), "--out", str(out)])  # the next run removes it
+        assert not [p for p in out.iterdir() if p.name.startswith((".pub.tmp", ".pub.old"))]
+    else:
+        assert left == []
+
+
+def test_publishing_without_an_atomic_exchange_restores_the_old_artefact(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """On a filesystem without RENAME_EXCHANGE the old artefact is moved aside: an interrupt
+    between the two renames puts it back, and so does the next run after a SIGKILL."""
+    from cmsnet_export import pipeline
+
+    out = tmp_path / "out"
+    second = _publish_window_run(tmp_path, tiny_checkpoint, tiny_data, out)
+    monkeypatch.setattr(pipeline, "_exchange", lambda a, b: False)
+
+    def interrupted() -> None:
+        assert not (out / "pub").exists()  # inside the window: moved aside
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "_pause_for_tests", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run_recipe(second, out_dir=out, log=lambda _: None)
+    assert _complete(out / "pub")["recipe"]["description"] == ""
+    # a SIGKILL in the same place leaves the old artefact aside under a dead pid
+    os.replace(out / "pub", out / ".pub.old-999999999")
+    missing = tmp_path / "second" / "pub.yaml"
+    missing.write_text(missing.read_text().replace(str(tiny_checkpoint), str(tmp_path / "none")))
+    with pytest.raises(CmsnetError):
+        pipeline.run_recipe(missing, out_dir=out, log=lambda _: None)
+    assert _complete(out / "pub")["recipe"]["description"] == ""  # restored by the next run
+    assert not list(out.glob(".pub.old-*"))
+
+
 def test_second_writer_fails_clearly_while_first_runs(
     tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
