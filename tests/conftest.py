@@ -62,6 +62,34 @@ def tiny_checkpoint(tiny_data: Path, tmp_path_factory: pytest.TempPathFactory) -
     return out
 
 
+def sensitive_cm3(size: tuple[int, int] = TINY_INPUT):
+    """A CM3 with random weights whose BatchNorm statistics were measured on random inputs and
+    whose logits are centred per class: its labels vary over a frame and int8 rounding flips
+    some of them, which a briefly trained network (near-constant labels) never shows."""
+    import torch
+
+    from cmsnet_export.models import build
+
+    torch.manual_seed(0)
+    model = build("CM3", input_size=size)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.momentum = None  # running stats = plain average of the batches below
+            with torch.no_grad():
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.2, 0.2)
+    model.train()
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for _ in range(2):
+            model(torch.rand(2, 3, *size, generator=g) * 2 - 1)
+        model.eval()
+        model.classifier.bias -= model.logits(torch.rand(2, 3, *size, generator=g) * 2 - 1).mean(
+            dim=(0, 2, 3)
+        )
+    return model
+
+
 def write_recipe(path: Path, checkpoint: Path, data: Path, steps: str, extra: str = "") -> Path:
     """A recipe YAML with tiny latency settings, for tests."""
     path.write_text(

@@ -17,6 +17,7 @@ import onnx
 import onnxruntime as ort
 import pytest
 import torch
+from conftest import sensitive_cm3
 from onnx import numpy_helper
 from onnxruntime.quantization import create_calibrator
 from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -24,7 +25,6 @@ from pydantic import ValidationError
 
 from cmsnet_export.data.kamino import Frame, KaminoSet, normalise_batch
 from cmsnet_export.errors import RecipeError
-from cmsnet_export.models import build
 from cmsnet_export.steps import fp16, quantize
 from cmsnet_export.steps.base import StepContext
 from cmsnet_export.steps.bias_correction import _conv_delta
@@ -73,24 +73,7 @@ def _export(model: torch.nn.Module, output: str, path: Path) -> Path:
 @pytest.fixture(scope="module")
 def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """FP32 ONNX exports (argmax and logits outputs) of a CM3 with BN-sensible random weights."""
-    torch.manual_seed(0)
-    model = build("CM3", input_size=SIZE)
-    for m in model.modules():
-        if isinstance(m, torch.nn.BatchNorm2d):
-            m.momentum = None  # running stats = plain average of the batches below
-            with torch.no_grad():
-                m.weight.uniform_(0.5, 1.5)
-                m.bias.uniform_(-0.2, 0.2)
-    model.train()
-    g = torch.Generator().manual_seed(1)
-    with torch.no_grad():
-        for _ in range(2):
-            model(torch.rand(2, 3, *SIZE, generator=g) * 2 - 1)
-        model.eval()
-        # centre the logits per class so the labels vary over the frame (not one class)
-        model.classifier.bias -= model.logits(torch.rand(2, 3, *SIZE, generator=g) * 2 - 1).mean(
-            dim=(0, 2, 3)
-        )
+    model = sensitive_cm3(SIZE)
     root = tmp_path_factory.mktemp("models")
     return {
         "argmax": _export(model, "argmax", root / "argmax.onnx"),

@@ -1,0 +1,170 @@
+"""What a user gets from each kind of artefact, through the CLI on a small input.
+
+One module-scoped run per artefact kind (INT8 for ONNX Runtime with a budget that binds, FP16,
+INT8 for TensorRT with its calibration cache) serves every assertion below, so the suite pays for
+each recipe once. The TensorRT cache is checked against the format read independently here, from
+the FP32 graph's own activations, not through the project's cache reader.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import struct
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+from conftest import sensitive_cm3, write_recipe
+
+from cmsnet_export.checkpoint import save_checkpoint
+from cmsnet_export.cli import main
+from cmsnet_export.data.kamino import load_frames, normalise_batch, scan_kamino
+
+EXACT = "  - remove: {softmax: argmax, dropout: true}\n  - fuse_bn: {}\n  - export: {opset: 17}\n"
+STEPS = {
+    # the budget binds on the sensitive CM3: fully int8 it labels < 99.9 % of the val pixels
+    # as the float graph does, so the fallback has to keep nodes in float
+    "int8": EXACT + "  - quantize: {calibration: {frames: 4}, bias_correction: true, "
+    "accuracy: {max_miou_drop: 0.0, max_condition_drop: 0.0, min_pixel_agreement: 0.999, "
+    "max_excluded: 400, batch: 24}}\n",
+    "fp16": EXACT + "  - fp16: {}\n",
+    "trt": EXACT + "  - quantize: {target: tensorrt, calibration: {frames: 4, method: minmax}, "
+    "tensorrt_calibration_cache: true, tensorrt_version: 10.14.1}\n",
+}
+
+
+@pytest.fixture(scope="module")
+def runs(tiny_data: Path, tmp_path_factory: pytest.TempPathFactory):
+    """name → (artefact folder, report.json) for each artefact kind."""
+    base = tmp_path_factory.mktemp("e2e")
+    checkpoint = save_checkpoint(sensitive_cm3(), base / "cm3.safetensors")
+    out: dict[str, tuple[Path, dict]] = {}
+    for name, steps in STEPS.items():
+        recipe = write_recipe(base / f"{name}.yaml", checkpoint, tiny_data, steps)
+        main([str(recipe), "--out", str(base / "artifacts")])
+        folder = base / "artifacts" / name
+        out[name] = (folder, json.loads((folder / "report.json").read_text()))
+    return out
+
+
+def _step(report: dict, name: str) -> dict:
+    return next(s for s in report["steps"] if s["name"] == name)
+
+
+def test_int8_budget_is_fitted_on_val_and_reported_on_test(runs) -> None:
+    _, report = runs["int8"]
+    acc = _step(report, "quantize")["checks"]["accuracy"]
+    fitted, reported = acc["fitted"], acc["reported"]
+    assert (fitted["split"], reported["split"]) == ("val", "test")
+    assert fitted["frames"] and reported["frames"] == report["data"]["eval_frames"]
+    assert not set(fitted["frames"]) & set(reported["frames"])
+    calibration = _step(report, "quantize")["checks"]["calibration"]["frames"]
+    assert not set(calibration) & (set(fitted["frames"]) | set(reported["frames"]))
+    # the budget bound: fully int8 missed it, the fallback kept nodes in float until it held
+    first, last = fitted["rounds"][0], fitted["rounds"][-1]
+    assert first["excluded"] == 0 and first["pixel_agreement"] < 0.999
+    assert last["excluded"] > 0 and last["pixel_agreement"] >= 0.999 and fitted["holds"] is True
+    assert fitted["miou_drop_pp"] <= 0.0 and fitted["worst_condition"]["drop_pp"] <= 0.0
+    # what the eval split says is reported as measured, with the verdict that follows from it
+    missed = [
+        reported["miou_drop_pp"] > 0.0,
+        reported["worst_condition"]["drop_pp"] > 0.0,
+        reported["pixel_agreement"] < 0.999,
+    ]
+    assert reported["holds"] is (not any(missed)) and len(reported["missed"]) == sum(missed)
+
+
+def test_int8_reports_name_what_stayed_in_float_and_why(runs) -> None:
+    folder, report = runs["int8"]
+    excluded = _step(report, "quantize")["checks"]["excluded"]
+    auto = [e for e in excluded if e["reason"].startswith("accuracy budget")]
+    assert auto and all("fitted on val" in e["reason"] for e in auto)
+    md = (folder / "report.md").read_text()
+    html = (folder / "report.html").read_text()
+    for entry in excluded:
+        assert f"`{entry['node']}`: {entry['reason']}" in md
+        assert f"{entry['node']}: {entry['reason']}" in html
+    assert re.search(r"\| fitted on \| val \| \d+ \|", md)
+    assert re.search(r"\| reported on \| test \| \d+ \|", md)
+    fitted = _step(report, "quantize")["checks"]["accuracy"]["fitted"]
+    assert "fitted on val: " + ", ".join(fitted["frames"]) in md
+
+
+def test_fp16_and_tensorrt_artefacts_keep_their_files(runs) -> None:
+    _, fp16 = runs["fp16"]
+    assert fp16["precision"] == "fp16" and fp16["artifact"] == "model.fp16.onnx"
+    assert set(fp16["files"]) == {"model.fp16.onnx", "model.onnx"}
+    _, trt = runs["trt"]
+    assert set(trt["files"]) >= {"model.int8.onnx", "calibration.cache", "dynamic_range.txt"}
+    quant = _step(trt, "quantize")["checks"]
+    assert quant["target"] == "tensorrt" and quant["qdq"]
+    assert quant["tensorrt_calibration_cache"]["header"] == "TRT-101401-EntropyCalibration2"
+
+
+@pytest.mark.parametrize("name", list(STEPS))
+def test_verify_passes_on_each_artefact(
+    name: str, runs, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder, _ = runs[name]
+    main(["verify", str(folder)])
+    assert "verified" in capsys.readouterr().err
+
+
+def test_compare_reads_the_real_reports(runs, capsys: pytest.CaptureFixture[str]) -> None:
+    capsys.readouterr()
+    main(["compare", *(str(f / "report.json") for f, _ in runs.values()), "--json"])
+    rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)["rows"]}
+    assert set(rows) == set(runs)
+    for name, (_, report) in runs.items():
+        row = rows[name]
+        assert row["precision"] == report["precision"]
+        assert row["miou_drop_pp"] == report["accuracy"]["miou_drop_pp"]
+        assert row["fps_1"] == report["latency"]["artifact"]["1"]["fps"]
+        assert row["sha256"] == report["artifact_sha256"]
+
+
+def _read_cache_independently(path: Path) -> tuple[str, dict[str, float]]:
+    """TensorRT's calibration cache as its format is documented: a ``TRT-<version>-<calibrator>``
+    header, then ``tensor: XXXXXXXX`` lines, the big-endian hex of the float32 scale."""
+    header, *lines = path.read_text().splitlines()
+    scales = {}
+    for line in lines:
+        match = re.fullmatch(r"(.+): ([0-9a-f]{8})", line)
+        assert match, line
+        scales[match[1]] = struct.unpack(">f", bytes.fromhex(match[2]))[0]
+    return header, scales
+
+
+def test_tensorrt_cache_holds_amax_over_127_of_the_models_own_activations(
+    runs, tiny_data: Path
+) -> None:
+    folder, report = runs["trt"]
+    header, scales = _read_cache_independently(folder / "calibration.cache")
+    assert header == "TRT-101401-EntropyCalibration2"
+    # every float tensor of the FP32 graph, run on the calibration frames the report lists
+    model = onnx.shape_inference.infer_shapes(onnx.load(str(folder / "model.onnx")))
+    floats = [
+        v.name
+        for v in [*model.graph.value_info, *model.graph.input, *model.graph.output]
+        if v.type.tensor_type.elem_type == onnx.TensorProto.FLOAT
+    ]
+    del model.graph.output[:]
+    model.graph.output.extend(onnx.ValueInfoProto(name=n) for n in floats)
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    by_rel = {f.rel: f for f in scan_kamino(tiny_data).frames}
+    listed = _step(report, "quantize")["checks"]["calibration"]["frames"]
+    _, images, _ = load_frames(
+        [by_rel[r] for r in listed], tuple(report["model"]["input_shape"][2:])
+    )
+    amax = dict.fromkeys(floats, 0.0)
+    for image in images:
+        outputs = session.run(floats, {"image": normalise_batch(image[None])})
+        for name, value in zip(floats, outputs, strict=True):
+            amax[name] = max(amax[name], float(np.abs(value).max()))
+    assert set(scales) == set(floats)
+    for name in floats:
+        # rel 1e-5: ONNX Runtime fuses ops differently in the two sessions (last-bit rounding)
+        assert scales[name] == pytest.approx(amax[name] / 127.0, rel=1e-5), name
