@@ -421,6 +421,52 @@ def test_accuracy_fallback_excludes_nodes_until_the_budget_holds(
     assert f"{len(auto) + len(excluded[0]['nodes'])} node(s) kept in float" in result.summary
 
 
+#: Each knob alone, made to bind: how to tell from a fallback round that it is missed.
+KNOBS = {
+    "max_miou_drop": ({"max_miou_drop": 0.0}, lambda r: r["miou_drop_pp"] > 0.0),
+    "max_condition_drop": (
+        {"max_miou_drop": 100.0, "max_condition_drop": 0.0},
+        lambda r: r["worst_condition_drop_pp"] > 0.0,
+    ),
+    "min_pixel_agreement": (
+        {"max_miou_drop": 100.0, "min_pixel_agreement": 0.9999},
+        lambda r: r["pixel_agreement"] < 0.9999,
+    ),
+    "drop_one": ({"max_miou_drop": 0.0, "method": "drop_one"}, lambda r: r["miou_drop_pp"] > 0.0),
+    "frames": ({"max_miou_drop": 0.0, "frames": 2}, lambda r: r["miou_drop_pp"] > 0.0),
+}
+
+
+@pytest.mark.parametrize("knob", list(KNOBS))
+def test_each_budget_knob_binds_and_the_fallback_keeps_nodes_until_it_holds(
+    knob: str, tmp_path: Path, dataset: dict, models
+) -> None:
+    budget, missed = KNOBS[knob]
+    _, result = _quantize(
+        tmp_path,
+        dataset,
+        models["argmax"],
+        exclude=["/backbone/*"],
+        accuracy={**budget, "max_excluded": 20, "batch": 1},
+    )
+    fitted = result.checks["accuracy"]["fitted"]
+    rounds = fitted["rounds"]
+    # missed fully int8 and in every round but the last: nodes were kept only until it held
+    assert all(missed(r) for r in rounds[:-1]) and not missed(rounds[-1]), rounds
+    assert len(rounds) >= 2 and fitted["holds"] is True
+    auto = [e for e in result.checks["excluded"] if e["reason"].startswith("accuracy budget")]
+    assert len(auto) == rounds[-1]["excluded"]
+    val = [f.rel for f in dataset["frames"] if f.split == "val"]
+    if knob == "drop_one":
+        assert all("drop-one gain" in e["reason"] and "drop_pp_alone" in e for e in auto)
+        gains = [e["drop_pp_alone"] for e in auto]
+        assert gains == sorted(gains)  # the measured best first
+    if knob == "frames":
+        assert fitted["frames"] == [val[0], val[-1]]  # 2 frames spread over the split
+    else:
+        assert fitted["frames"] == val
+
+
 def test_budget_refuses_to_fit_on_the_eval_split(tmp_path: Path, dataset: dict, models) -> None:
     with pytest.raises(RecipeError, match=r"accuracy\.split is 'test', the eval split"):
         _quantize(
