@@ -207,11 +207,12 @@ def test_float_islands_compute_float_in_onnxruntime_and_openvino(
     # a random-weight network flips labels on one-step rounding differences (measured 93–99.9 %
     # per frame here); on the trained CM3 `check` holds the two to 99.5 % (README)
     assert float(np.mean(same)) >= 0.95, same
-    # each float conv the budget kept, alone on the same int8 input: both runtimes compute
-    # dequantize → float conv, what the QDQ graph says (fused into a per-tensor int8 QLinearConv,
-    # ONNX Runtime's output would differ by the weights' rounding)
+    # each float conv kept between int8 neighbours, cut out with its int8 input and its int8
+    # output (DQ → Conv → Q → DQ, the shape ONNX Runtime would fuse into a per-tensor int8
+    # QLinearConv): both runtimes give the QDQ graph's float arithmetic, re-quantized
     model = onnx.load(str(artefact))
     inits = {i.name: onnx.numpy_helper.to_array(i) for i in model.graph.initializer}
+    consumers = {i: n for n in model.graph.node for i in n.input}
     kept = [
         node
         for e in _step(report, "quantize")["checks"]["excluded"]
@@ -221,9 +222,11 @@ def test_float_islands_compute_float_in_onnxruntime_and_openvino(
     assert islands
     rng = np.random.default_rng(0)
     for conv, dq in islands:
-        name = conv.name
+        q_out = consumers[conv.output[0]]
+        dq_out = consumers[q_out.output[0]]
+        assert (q_out.op_type, dq_out.op_type) == ("QuantizeLinear", "DequantizeLinear")
         part = tmp_path / "island.onnx"
-        onnx.utils.extract_model(str(artefact), str(part), [dq.input[0]], [conv.output[0]])
+        onnx.utils.extract_model(str(artefact), str(part), [dq.input[0]], [dq_out.output[0]])
         scale, zero = inits[dq.input[1]], inits[dq.input[2]]
         attrs = {a.name: onnx.helper.get_attribute_value(a) for a in conv.attribute}
         shape = [
@@ -234,18 +237,24 @@ def test_float_islands_compute_float_in_onnxruntime_and_openvino(
         real = (q.astype(np.float64) - zero.reshape(channel)) * scale.reshape(channel)
         pads = attrs.get("pads", [0, 0, 0, 0])
         assert pads[:2] == pads[2:]
-        expected = torch.nn.functional.conv2d(
+        bias = inits[conv.input[2]].astype(np.float64) if len(conv.input) > 2 else None
+        y = torch.nn.functional.conv2d(
             torch.from_numpy(real),
             torch.from_numpy(inits[conv.input[1]].astype(np.float64)),
-            torch.from_numpy(inits[conv.input[2]].astype(np.float64))
-            if len(conv.input) > 2
-            else None,
+            None if bias is None else torch.from_numpy(bias),
             stride=attrs.get("strides", [1, 1]),
             padding=pads[:2],
             dilation=attrs.get("dilations", [1, 1]),
             groups=attrs.get("group", 1),
         ).numpy()
-        tolerance = 1e-4 * float(np.abs(expected).max())
+        out_scale, out_zero = inits[q_out.input[1]], inits[q_out.input[2]]
+        info = np.iinfo(out_zero.dtype)
+        steps = np.clip(np.rint(y / out_scale) + out_zero, info.min, info.max)
+        expected = (steps - out_zero) * out_scale
         for runtime in ("onnxruntime", "openvino"):
             got = LoadedModel(part, runtime, None, 1).run(q)[0]
-            assert np.abs(got - expected).max() <= tolerance, (name, runtime)
+            off = np.abs(got - expected) > out_scale / 2
+            # rounding ties aside (measured 0.003 % on CM3), every value is the QDQ graph's;
+            # a per-tensor int8 conv in its place moved 5.7 % of them
+            assert float(off.mean()) <= 1e-3, (conv.name, runtime, float(off.mean()))
+            assert np.abs(got - expected).max() <= 1.01 * out_scale, (conv.name, runtime)
