@@ -258,3 +258,32 @@ def test_float_islands_compute_float_in_onnxruntime_and_openvino(
             # a per-tensor int8 conv in its place moved 5.7 % of them
             assert float(off.mean()) <= 1e-3, (conv.name, runtime, float(off.mean()))
             assert np.abs(got - expected).max() <= 1.01 * out_scale, (conv.name, runtime)
+
+
+def test_verify_fails_on_an_artefact_that_no_longer_scores_its_report(
+    runs, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Hashes made to match a swapped-in model: only the re-scoring can catch it."""
+    import shutil
+
+    from cmsnet_export.bench import sha256
+
+    source, report = runs["islands"]
+    folder = tmp_path / "tampered"
+    shutil.copytree(source, folder)
+    model = onnx.load(str(folder / report["artifact"]))
+    bias = next(i for i in model.graph.initializer if i.name == "model.classifier.bias_quantized")
+    values = onnx.numpy_helper.to_array(bias).copy()
+    values[0] = np.iinfo(np.int32).max // 2  # every pixel becomes background
+    bias.CopyFrom(onnx.numpy_helper.from_array(values, bias.name))
+    onnx.save(model, str(folder / report["artifact"]))
+    digest = sha256(folder / report["artifact"])
+    report = {**report, "artifact_sha256": digest}
+    report["files"][report["artifact"]]["sha256"] = digest
+    (folder / "report.json").write_text(json.dumps(report))
+    with pytest.raises(SystemExit) as exc:
+        main(["verify", str(folder)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith(f"error: {folder}: the artefact scores mIoU "), err
+    assert "the report says" in err[-1]

@@ -77,8 +77,11 @@ def test_deployment_io_uint8_in_uint8_labels_low_res(
     inp, out = report["model"]["inputs"][0], report["model"]["outputs"][0]
     assert inp["dtype"] == "uint8" and inp["shape"] == ["batch", *TINY_INPUT, 3]
     assert out["dtype"] == "uint8" and out["shape"] == ["batch", 5, 7]  # 1/16 of 65×97
-    # low-res labels are upsampled (nearest) for scoring: close to, not equal to, the reference
+    # low-res labels are upsampled (nearest) for scoring: close to the reference (equal only
+    # for this briefly trained checkpoint's near-constant labels), and the step says it is lossy
     assert report["accuracy"]["pixel_agreement"] > 0.5
+    remove = report["steps"][0]
+    assert remove["checks"]["exact"] is False and "lossy" in remove["changed"]
 
 
 def _ctx(model: torch.nn.Module, frames: int = 2) -> StepContext:

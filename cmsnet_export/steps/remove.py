@@ -90,8 +90,11 @@ def apply(config: RemoveConfig, ctx: StepContext) -> StepResult:
         model.output = config.softmax
         removed.append(f"softmax (output: {config.softmax})")
     if config.final_upsample == "low_res":
+        # not exact: argmax at 1/16 then a nearest upsample is not the argmax of bilinearly
+        # upsampled logits (labels move along class boundaries; the report measures by how much)
         model.low_res = True
-        removed.append(f"final upsample (output at 1/{model.config.output_stride})")
+        removed.append(f"final upsample (output at 1/{model.config.output_stride}, lossy)")
+        exact = False
     if config.residual_blocks:
         removed += _drop_residual_blocks(model, config.residual_blocks)
         exact = False
