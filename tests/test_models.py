@@ -16,6 +16,11 @@ THESIS_PARAMS_K = {
     "CM0": 2144, "CM1": 2033, "CM2": 4408, "CM3": 2144, "CM4": 2033,
     "CM5": 4408, "CM6": 2150, "CM7": 2039, "CM8": 4414,
 }  # fmt: skip
+#: The exact Keras-style counts the README's model-zoo table states.
+README_PARAMS = {
+    "CM0": 2_144_586, "CM1": 2_033_034, "CM2": 4_408_138, "CM3": 2_144_586, "CM4": 2_033_034,
+    "CM5": 4_408_138, "CM6": 2_150_698, "CM7": 2_039_146, "CM8": 4_414_250,
+}  # fmt: skip
 SMALL = (65, 97)
 
 
@@ -24,6 +29,7 @@ def test_info_json_reproduces_thesis_table(name: str, capsys: pytest.CaptureFixt
     main(["info", name, "--json", "--input", "65x97"])
     d = json.loads(capsys.readouterr().out)
     assert d["params_keras"] // 1000 == THESIS_PARAMS_K[name]
+    assert d["params_keras"] == README_PARAMS[name]
     assert d["params"] < d["params_keras"]  # running mean/var are not torch parameters
     assert d["arrangement"] == name
     assert d["num_classes"] == 10 and d["input_size"] == [65, 97]
