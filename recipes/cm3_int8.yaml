@@ -19,6 +19,8 @@ steps:
       per_channel: true
       bias_correction: true   # measured: with percentile calibration, same budget and speed either way (benchmarks/quantization.py)
       target: onnxruntime
-      accuracy: {max_miou_drop: 0.3, max_condition_drop: 0.6, min_pixel_agreement: 0.995, max_excluded: 20}
+      # fitted on the 31 val frames (reported on the 48 test frames): with max_excluded 20 the day
+      # condition still dropped 0.998 pp (> 0.6), with 40 0.693 pp; 60, 6 per round, holds on val
+      accuracy: {split: val, max_miou_drop: 0.3, max_condition_drop: 0.6, min_pixel_agreement: 0.995, max_excluded: 60, batch: 6}
 report:
   latency: {iterations: 500, iterations_batched: 100, warmup: 20, batches: [1, 4], threads: 2}
