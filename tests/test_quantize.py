@@ -17,6 +17,7 @@ import onnx
 import onnxruntime as ort
 import pytest
 import torch
+from conftest import sensitive_cm3
 from onnx import numpy_helper
 from onnxruntime.quantization import create_calibrator
 from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -32,7 +33,6 @@ from cmsnet_export.artefact_metadata import (
 from cmsnet_export.data.kamino import Frame, KaminoSet, normalise_batch
 from cmsnet_export.data.labelme import CLASSES
 from cmsnet_export.errors import RecipeError
-from cmsnet_export.models import build
 from cmsnet_export.steps import fp16, quantize
 from cmsnet_export.steps.base import StepContext
 from cmsnet_export.steps.bias_correction import _conv_delta
@@ -96,24 +96,7 @@ def _export(model: torch.nn.Module, output: str, path: Path) -> Path:
 @pytest.fixture(scope="module")
 def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """FP32 ONNX exports (argmax and logits outputs) of a CM3 with BN-sensible random weights."""
-    torch.manual_seed(0)
-    model = build("CM3", input_size=SIZE)
-    for m in model.modules():
-        if isinstance(m, torch.nn.BatchNorm2d):
-            m.momentum = None  # running stats = plain average of the batches below
-            with torch.no_grad():
-                m.weight.uniform_(0.5, 1.5)
-                m.bias.uniform_(-0.2, 0.2)
-    model.train()
-    g = torch.Generator().manual_seed(1)
-    with torch.no_grad():
-        for _ in range(2):
-            model(torch.rand(2, 3, *SIZE, generator=g) * 2 - 1)
-        model.eval()
-        # centre the logits per class so the labels vary over the frame (not one class)
-        model.classifier.bias -= model.logits(torch.rand(2, 3, *SIZE, generator=g) * 2 - 1).mean(
-            dim=(0, 2, 3)
-        )
+    model = sensitive_cm3(SIZE)
     root = tmp_path_factory.mktemp("models")
     return {
         "argmax": _export(model, "argmax", root / "argmax.onnx"),
@@ -123,10 +106,11 @@ def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 @pytest.fixture(scope="module")
 def dataset(models: dict[str, Path]) -> dict:
-    """8 train frames (all conditions, some dusty), 3 test frames; labels = float predictions."""
-    frames = [_frame(i, "train", CONDITIONS[i % 4], dusty=i % 3 == 0) for i in range(8)] + [
-        _frame(100 + i, "test", CONDITIONS[i % 4]) for i in range(3)
-    ]
+    """8 train frames (all conditions, some dusty), 3 val and 3 test frames; labels = float
+    predictions."""
+    frames = [_frame(i, "train", CONDITIONS[i % 4], dusty=i % 3 == 0) for i in range(8)]
+    frames += [_frame(80 + i, "val", CONDITIONS[i % 4]) for i in range(3)]
+    frames += [_frame(100 + i, "test", CONDITIONS[i % 4]) for i in range(3)]
     rng = np.random.default_rng(0)
     images = {f.rel: rng.integers(0, 256, (*SIZE, 3), dtype=np.uint8) for f in frames}
     session = ort.InferenceSession(str(models["argmax"]), providers=["CPUExecutionProvider"])
@@ -440,16 +424,90 @@ def test_accuracy_fallback_excludes_nodes_until_the_budget_holds(
         accuracy={"max_miou_drop": 0.0, "max_excluded": 20, "method": "sqnr"},
     )
     accuracy = result.checks["accuracy"]
-    assert accuracy["rounds"][0]["miou_drop_pp"] > 0.0  # quantizing the head did cost labels
-    assert accuracy["miou_drop_pp"] <= 0.0
+    fitted, reported = accuracy["fitted"], accuracy["reported"]
+    assert fitted["rounds"][0]["miou_drop_pp"] > 0.0  # quantizing the head did cost labels
+    assert fitted["miou_drop_pp"] <= 0.0 and fitted["holds"] is True
     assert accuracy["reference"] == "float ONNX"
+    # fitted on the val frames, reported on the test frames, never the same frame
+    val = [f.rel for f in dataset["frames"] if f.split == "val"]
+    test = [f.rel for f in dataset["frames"] if f.split == "test"]
+    assert (fitted["split"], fitted["frames"]) == ("val", val)
+    assert (reported["split"], reported["frames"]) == ("test", test)
+    assert reported["holds"] is (not reported["missed"])
+    assert reported["holds"] is (reported["miou_drop_pp"] <= 0.0)
     excluded = result.checks["excluded"]
     assert excluded[0]["pattern"] == "/backbone/*" and len(excluded[0]["nodes"]) > 50
     auto = excluded[1:]
     assert auto and all(isinstance(e["sqnr_db"], float) and e["reason"] for e in auto)
     assert all(not e["node"].startswith("/backbone/") for e in auto)
-    assert len(accuracy["rounds"]) >= 2
+    assert len(fitted["rounds"]) >= 2
     assert f"{len(auto) + len(excluded[0]['nodes'])} node(s) kept in float" in result.summary
+
+
+#: Each knob alone, made to bind: how to tell from a fallback round that it is missed.
+KNOBS = {
+    "max_miou_drop": ({"max_miou_drop": 0.0}, lambda r: r["miou_drop_pp"] > 0.0),
+    "max_condition_drop": (
+        {"max_miou_drop": 100.0, "max_condition_drop": 0.0},
+        lambda r: r["worst_condition_drop_pp"] > 0.0,
+    ),
+    "min_pixel_agreement": (
+        {"max_miou_drop": 100.0, "min_pixel_agreement": 0.9999},
+        lambda r: r["pixel_agreement"] < 0.9999,
+    ),
+    "drop_one": ({"max_miou_drop": 0.0, "method": "drop_one"}, lambda r: r["miou_drop_pp"] > 0.0),
+    "frames": ({"max_miou_drop": 0.0, "frames": 2}, lambda r: r["miou_drop_pp"] > 0.0),
+}
+
+
+@pytest.mark.parametrize("knob", list(KNOBS))
+def test_each_budget_knob_binds_and_the_fallback_keeps_nodes_until_it_holds(
+    knob: str, tmp_path: Path, dataset: dict, models
+) -> None:
+    budget, missed = KNOBS[knob]
+    _, result = _quantize(
+        tmp_path,
+        dataset,
+        models["argmax"],
+        exclude=["/backbone/*"],
+        accuracy={**budget, "max_excluded": 20, "batch": 1},
+    )
+    fitted = result.checks["accuracy"]["fitted"]
+    rounds = fitted["rounds"]
+    # missed fully int8 and in every round but the last: nodes were kept only until it held
+    assert all(missed(r) for r in rounds[:-1]) and not missed(rounds[-1]), rounds
+    assert len(rounds) >= 2 and fitted["holds"] is True
+    auto = [e for e in result.checks["excluded"] if e["reason"].startswith("accuracy budget")]
+    assert len(auto) == rounds[-1]["excluded"]
+    val = [f.rel for f in dataset["frames"] if f.split == "val"]
+    if knob == "drop_one":
+        assert all("drop-one gain" in e["reason"] and "drop_pp_alone" in e for e in auto)
+        gains = [e["drop_pp_alone"] for e in auto]
+        assert gains == sorted(gains)  # the measured best first
+    if knob == "frames":
+        assert fitted["frames"] == [val[0], val[-1]]  # 2 frames spread over the split
+    else:
+        assert fitted["frames"] == val
+
+
+def test_budget_refuses_to_fit_on_the_eval_split(tmp_path: Path, dataset: dict, models) -> None:
+    with pytest.raises(RecipeError, match=r"accuracy\.split is 'test', the eval split"):
+        _quantize(
+            tmp_path, dataset, models["argmax"], accuracy={"max_miou_drop": 1, "split": "test"}
+        )
+    with pytest.raises(RecipeError, match="split 'nope' has no frames to fit"):
+        _quantize(
+            tmp_path, dataset, models["argmax"], accuracy={"max_miou_drop": 1, "split": "nope"}
+        )
+    # calibration may not draw on the frames the budget is fitted on either
+    with pytest.raises(RecipeError, match=r"calibration\.split is 'val', the split the accuracy"):
+        _quantize(
+            tmp_path,
+            dataset,
+            models["argmax"],
+            calibration={"frames": 4, "split": "val"},
+            accuracy={"max_miou_drop": 1},
+        )
 
 
 # ------------------------------------------------------------------ CLE, bias correction, FP16

@@ -1,0 +1,289 @@
+"""What a user gets from each kind of artefact, through the CLI on a small input.
+
+One module-scoped run per artefact kind (INT8 for ONNX Runtime with a budget that binds, FP16,
+INT8 for TensorRT with its calibration cache) serves every assertion below, so the suite pays for
+each recipe once. The TensorRT cache is checked against the format read independently here, from
+the FP32 graph's own activations, not through the project's cache reader.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+import struct
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+from conftest import sensitive_cm3, write_recipe
+
+from cmsnet_export.checkpoint import save_checkpoint
+from cmsnet_export.cli import main
+from cmsnet_export.data.kamino import load_frames, normalise_batch, scan_kamino
+
+HAS_OPENVINO = importlib.util.find_spec("openvino") is not None
+EXACT = "  - remove: {softmax: argmax, dropout: true}\n  - fuse_bn: {}\n  - export: {opset: 17}\n"
+STEPS = {
+    # the budget binds on the sensitive CM3: fully int8 it labels 87.9 % of the val frame's
+    # pixels as the float graph does, so the fallback has to keep nodes in float
+    "int8": EXACT + "  - quantize: {calibration: {frames: 4}, bias_correction: true, "
+    "accuracy: {max_miou_drop: 100.0, min_pixel_agreement: 0.9, max_excluded: 400, batch: 24}}\n",
+    # a user exclusion in the middle of the backbone: a float island between int8 neighbours
+    "islands": EXACT + "  - quantize: {calibration: {frames: 4}, "
+    "exclude: [/model/backbone/blocks.5/conv/conv.2/conv.2.0/Conv]}\n",
+    "fp16": EXACT + "  - fp16: {}\n",
+    "trt": EXACT + "  - quantize: {target: tensorrt, calibration: {frames: 4, method: minmax}, "
+    "tensorrt_calibration_cache: true, tensorrt_version: 10.14.1}\n",
+}
+
+
+@pytest.fixture(scope="module")
+def runs(tiny_data: Path, tmp_path_factory: pytest.TempPathFactory):
+    """name → (artefact folder, report.json) for each artefact kind."""
+    base = tmp_path_factory.mktemp("e2e")
+    checkpoint = save_checkpoint(sensitive_cm3(), base / "cm3.safetensors")
+    out: dict[str, tuple[Path, dict]] = {}
+    for name, steps in STEPS.items():
+        recipe = write_recipe(base / f"{name}.yaml", checkpoint, tiny_data, steps)
+        main([str(recipe), "--out", str(base / "artifacts")])
+        folder = base / "artifacts" / name
+        out[name] = (folder, json.loads((folder / "report.json").read_text()))
+    return out
+
+
+def _step(report: dict, name: str) -> dict:
+    return next(s for s in report["steps"] if s["name"] == name)
+
+
+def test_int8_budget_is_fitted_on_val_and_reported_on_test(runs) -> None:
+    _, report = runs["int8"]
+    acc = _step(report, "quantize")["checks"]["accuracy"]
+    fitted, reported = acc["fitted"], acc["reported"]
+    assert (fitted["split"], reported["split"]) == ("val", "test")
+    assert fitted["frames"] and reported["frames"] == report["data"]["eval_frames"]
+    assert not set(fitted["frames"]) & set(reported["frames"])
+    calibration = _step(report, "quantize")["checks"]["calibration"]["frames"]
+    assert not set(calibration) & (set(fitted["frames"]) | set(reported["frames"]))
+    # the budget bound: fully int8 missed it, the fallback kept nodes in float until it held
+    first, last = fitted["rounds"][0], fitted["rounds"][-1]
+    assert first["excluded"] == 0 and first["pixel_agreement"] < 0.9
+    assert last["excluded"] > 0 and last["pixel_agreement"] >= 0.9 and fitted["holds"] is True
+    # what the eval split says is reported as measured, with the verdict that follows from it
+    missed = [reported["miou_drop_pp"] > 100.0, reported["pixel_agreement"] < 0.9]
+    assert reported["holds"] is (not any(missed)) and len(reported["missed"]) == sum(missed)
+
+
+def test_int8_reports_name_what_stayed_in_float_and_why(runs) -> None:
+    folder, report = runs["int8"]
+    excluded = _step(report, "quantize")["checks"]["excluded"]
+    auto = [e for e in excluded if e["reason"].startswith("accuracy budget")]
+    assert auto and all("fitted on val" in e["reason"] for e in auto)
+    md = (folder / "report.md").read_text()
+    html = (folder / "report.html").read_text()
+    for entry in excluded:
+        node = entry.get("node") or f"{entry['pattern']} ({len(entry['nodes'])} nodes)"
+        assert f"`{node}`: {entry['reason']}" in md
+        assert f"{node}: {entry['reason']}" in html
+    assert re.search(r"\| fitted on \| val \| \d+ \|", md)
+    assert re.search(r"\| reported on \| test \| \d+ \|", md)
+    fitted = _step(report, "quantize")["checks"]["accuracy"]["fitted"]
+    assert "fitted on val: " + ", ".join(fitted["frames"]) in md
+
+
+def test_fp16_and_tensorrt_artefacts_keep_their_files(runs) -> None:
+    _, fp16 = runs["fp16"]
+    assert fp16["precision"] == "fp16" and fp16["artifact"] == "model.fp16.onnx"
+    assert set(fp16["files"]) == {"model.fp16.onnx", "model.onnx"}
+    _, trt = runs["trt"]
+    assert set(trt["files"]) >= {"model.int8.onnx", "calibration.cache", "dynamic_range.txt"}
+    quant = _step(trt, "quantize")["checks"]
+    assert quant["target"] == "tensorrt" and quant["qdq"]
+    assert quant["tensorrt_calibration_cache"]["header"] == "TRT-101401-EntropyCalibration2"
+
+
+@pytest.mark.parametrize("name", list(STEPS))
+def test_verify_passes_on_each_artefact(
+    name: str, runs, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder, _ = runs[name]
+    main(["verify", str(folder)])
+    assert "verified" in capsys.readouterr().err
+
+
+def test_compare_reads_the_real_reports(runs, capsys: pytest.CaptureFixture[str]) -> None:
+    capsys.readouterr()
+    main(["compare", *(str(f / "report.json") for f, _ in runs.values()), "--json"])
+    rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)["rows"]}
+    assert set(rows) == set(runs)
+    for name, (_, report) in runs.items():
+        row = rows[name]
+        assert row["precision"] == report["precision"]
+        assert row["miou_drop_pp"] == report["accuracy"]["miou_drop_pp"]
+        assert row["fps_1"] == report["latency"]["artifact"]["1"]["fps"]
+        assert row["sha256"] == report["artifact_sha256"]
+
+
+def _read_cache_independently(path: Path) -> tuple[str, dict[str, float]]:
+    """TensorRT's calibration cache as its format is documented: a ``TRT-<version>-<calibrator>``
+    header, then ``tensor: XXXXXXXX`` lines, the big-endian hex of the float32 scale."""
+    header, *lines = path.read_text().splitlines()
+    scales = {}
+    for line in lines:
+        match = re.fullmatch(r"(.+): ([0-9a-f]{8})", line)
+        assert match, line
+        scales[match[1]] = struct.unpack(">f", bytes.fromhex(match[2]))[0]
+    return header, scales
+
+
+def test_tensorrt_cache_holds_amax_over_127_of_the_models_own_activations(
+    runs, tiny_data: Path
+) -> None:
+    folder, report = runs["trt"]
+    header, scales = _read_cache_independently(folder / "calibration.cache")
+    assert header == "TRT-101401-EntropyCalibration2"
+    # every float tensor of the FP32 graph, run on the calibration frames the report lists
+    model = onnx.shape_inference.infer_shapes(onnx.load(str(folder / "model.onnx")))
+    floats = [
+        v.name
+        for v in [*model.graph.value_info, *model.graph.input, *model.graph.output]
+        if v.type.tensor_type.elem_type == onnx.TensorProto.FLOAT
+    ]
+    del model.graph.output[:]
+    model.graph.output.extend(onnx.ValueInfoProto(name=n) for n in floats)
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    by_rel = {f.rel: f for f in scan_kamino(tiny_data).frames}
+    listed = _step(report, "quantize")["checks"]["calibration"]["frames"]
+    _, images, _ = load_frames(
+        [by_rel[r] for r in listed], tuple(report["model"]["input_shape"][2:])
+    )
+    amax = dict.fromkeys(floats, 0.0)
+    for image in images:
+        outputs = session.run(floats, {"image": normalise_batch(image[None])})
+        for name, value in zip(floats, outputs, strict=True):
+            amax[name] = max(amax[name], float(np.abs(value).max()))
+    assert set(scales) == set(floats)
+    for name in floats:
+        # rel 1e-5: ONNX Runtime fuses ops differently in the two sessions (last-bit rounding)
+        assert scales[name] == pytest.approx(amax[name] / 127.0, rel=1e-5), name
+
+
+def _islands(
+    model: onnx.ModelProto, names: list[str]
+) -> list[tuple[onnx.NodeProto, onnx.NodeProto]]:
+    """The float convs among ``names`` that read an int8 tensor, with the DequantizeLinear
+    feeding each (a conv after a float op, such as the pyramid's ReduceMean, reads no int8)."""
+    producer = {o: n for n in model.graph.node for o in n.output}
+    convs = [n for n in model.graph.node if n.name in names]
+    return [
+        (c, producer[c.input[0]])
+        for c in convs
+        if c.input[0] in producer and producer[c.input[0]].op_type == "DequantizeLinear"
+    ]
+
+
+@pytest.mark.skipif(not HAS_OPENVINO, reason="openvino is not installed (the [openvino] extra)")
+def test_float_islands_compute_float_in_onnxruntime_and_openvino(
+    runs, tiny_data: Path, tmp_path: Path
+) -> None:
+    import torch
+
+    from cmsnet_export.bench import LoadedModel
+
+    folder, report = runs["islands"]
+    artefact = folder / report["artifact"]
+    # the two runtimes on the whole artefact, on the eval frames
+    by_rel = {f.rel: f for f in scan_kamino(tiny_data).frames}
+    size = tuple(report["model"]["input_shape"][2:])
+    _, images, _ = load_frames([by_rel[r] for r in report["data"]["eval_frames"]], size)
+    ort_run = LoadedModel(artefact, "onnxruntime", None, 1).run
+    ov_run = LoadedModel(artefact, "openvino", None, 1).run
+    same = [
+        float((ort_run(x)[0] == ov_run(x)[0]).mean())
+        for x in (normalise_batch(im[None]) for im in images)
+    ]
+    # a random-weight network flips labels on one-step rounding differences (measured 93–99.9 %
+    # per frame here); on the trained CM3 `check` holds the two to 99.5 % (README)
+    assert float(np.mean(same)) >= 0.95, same
+    # each float conv kept between int8 neighbours, cut out with its int8 input and its int8
+    # output (DQ → Conv → Q → DQ, the shape ONNX Runtime would fuse into a per-tensor int8
+    # QLinearConv): both runtimes give the QDQ graph's float arithmetic, re-quantized
+    model = onnx.load(str(artefact))
+    inits = {i.name: onnx.numpy_helper.to_array(i) for i in model.graph.initializer}
+    consumers = {i: n for n in model.graph.node for i in n.input}
+    kept = [
+        node
+        for e in _step(report, "quantize")["checks"]["excluded"]
+        for node in ([e["node"]] if "node" in e else e["nodes"])
+    ]
+    islands = _islands(model, kept)
+    assert islands
+    rng = np.random.default_rng(0)
+    for conv, dq in islands:
+        q_out = consumers[conv.output[0]]
+        dq_out = consumers[q_out.output[0]]
+        assert (q_out.op_type, dq_out.op_type) == ("QuantizeLinear", "DequantizeLinear")
+        part = tmp_path / "island.onnx"
+        onnx.utils.extract_model(str(artefact), str(part), [dq.input[0]], [dq_out.output[0]])
+        scale, zero = inits[dq.input[1]], inits[dq.input[2]]
+        attrs = {a.name: onnx.helper.get_attribute_value(a) for a in conv.attribute}
+        shape = [
+            d.dim_value for d in onnx.load(str(part)).graph.input[0].type.tensor_type.shape.dim
+        ]
+        q = rng.integers(0, 256, (1, *shape[1:])).astype(zero.dtype)
+        channel = (1, -1, 1, 1) if scale.ndim else ()
+        real = (q.astype(np.float64) - zero.reshape(channel)) * scale.reshape(channel)
+        pads = attrs.get("pads", [0, 0, 0, 0])
+        assert pads[:2] == pads[2:]
+        bias = inits[conv.input[2]].astype(np.float64) if len(conv.input) > 2 else None
+        y = torch.nn.functional.conv2d(
+            torch.from_numpy(real),
+            torch.from_numpy(inits[conv.input[1]].astype(np.float64)),
+            None if bias is None else torch.from_numpy(bias),
+            stride=attrs.get("strides", [1, 1]),
+            padding=pads[:2],
+            dilation=attrs.get("dilations", [1, 1]),
+            groups=attrs.get("group", 1),
+        ).numpy()
+        out_scale, out_zero = inits[q_out.input[1]], inits[q_out.input[2]]
+        info = np.iinfo(out_zero.dtype)
+        steps = np.clip(np.rint(y / out_scale) + out_zero, info.min, info.max)
+        expected = (steps - out_zero) * out_scale
+        for runtime in ("onnxruntime", "openvino"):
+            got = LoadedModel(part, runtime, None, 1).run(q)[0]
+            off = np.abs(got - expected) > out_scale / 2
+            # rounding ties aside (measured 0.003 % on CM3), every value is the QDQ graph's;
+            # a per-tensor int8 conv in its place moved 5.7 % of them
+            assert float(off.mean()) <= 1e-3, (conv.name, runtime, float(off.mean()))
+            assert np.abs(got - expected).max() <= 1.01 * out_scale, (conv.name, runtime)
+
+
+def test_verify_fails_on_an_artefact_that_no_longer_scores_its_report(
+    runs, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Hashes made to match a swapped-in model: only the re-scoring can catch it."""
+    import shutil
+
+    from cmsnet_export.bench import sha256
+
+    source, report = runs["islands"]
+    folder = tmp_path / "tampered"
+    shutil.copytree(source, folder)
+    model = onnx.load(str(folder / report["artifact"]))
+    bias = next(i for i in model.graph.initializer if i.name == "model.classifier.bias_quantized")
+    values = onnx.numpy_helper.to_array(bias).copy()
+    values[0] = np.iinfo(np.int32).max // 2  # every pixel becomes background
+    bias.CopyFrom(onnx.numpy_helper.from_array(values, bias.name))
+    onnx.save(model, str(folder / report["artifact"]))
+    digest = sha256(folder / report["artifact"])
+    report = {**report, "artifact_sha256": digest}
+    report["files"][report["artifact"]]["sha256"] = digest
+    (folder / "report.json").write_text(json.dumps(report))
+    with pytest.raises(SystemExit) as exc:
+        main(["verify", str(folder)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith(f"error: {folder}: the artefact scores mIoU "), err
+    assert "the report says" in err[-1]
