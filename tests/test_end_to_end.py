@@ -27,10 +27,11 @@ from cmsnet_export.data.kamino import load_frames, normalise_batch, scan_kamino
 HAS_OPENVINO = importlib.util.find_spec("openvino") is not None
 EXACT = "  - remove: {softmax: argmax, dropout: true}\n  - fuse_bn: {}\n  - export: {opset: 17}\n"
 STEPS = {
-    # the budget binds on the sensitive CM3: fully int8 it labels 87.9 % of the val frame's
-    # pixels as the float graph does, so the fallback has to keep nodes in float
+    # the budget binds on the sensitive CM3: fully int8 it labels about 88–90 % of the val
+    # frame's pixels as the float graph does (the BN statistics' rounding moves it), so the
+    # fallback has to keep nodes in float to reach 97 %
     "int8": EXACT + "  - quantize: {calibration: {frames: 4}, bias_correction: true, "
-    "accuracy: {max_miou_drop: 100.0, min_pixel_agreement: 0.9, max_excluded: 400, batch: 24}}\n",
+    "accuracy: {max_miou_drop: 100.0, min_pixel_agreement: 0.97, max_excluded: 400, batch: 24}}\n",
     # a user exclusion in the middle of the backbone: a float island between int8 neighbours
     "islands": EXACT + "  - quantize: {calibration: {frames: 4}, "
     "exclude: [/model/backbone/blocks.5/conv/conv.2/conv.2.0/Conv]}\n",
@@ -69,10 +70,10 @@ def test_int8_budget_is_fitted_on_val_and_reported_on_test(runs) -> None:
     assert not set(calibration) & (set(fitted["frames"]) | set(reported["frames"]))
     # the budget bound: fully int8 missed it, the fallback kept nodes in float until it held
     first, last = fitted["rounds"][0], fitted["rounds"][-1]
-    assert first["excluded"] == 0 and first["pixel_agreement"] < 0.9
-    assert last["excluded"] > 0 and last["pixel_agreement"] >= 0.9 and fitted["holds"] is True
+    assert first["excluded"] == 0 and first["pixel_agreement"] < 0.97
+    assert last["excluded"] > 0 and last["pixel_agreement"] >= 0.97 and fitted["holds"] is True
     # what the eval split says is reported as measured, with the verdict that follows from it
-    missed = [reported["miou_drop_pp"] > 100.0, reported["pixel_agreement"] < 0.9]
+    missed = [reported["miou_drop_pp"] > 100.0, reported["pixel_agreement"] < 0.97]
     assert reported["holds"] is (not any(missed)) and len(reported["missed"]) == sum(missed)
 
 
