@@ -3,7 +3,10 @@
 Weights are never unpickled: safetensors is the format, and a legacy ``.pt``/``.pth`` file is read
 only when the caller allows it explicitly, and then with ``weights_only=True``.
 The arrangement config is stored both in the safetensors header (so the weights alone describe
-the network) and in the sidecar (with classes, normalisation, training data and metrics).
+the network) and in the sidecar (with classes, normalisation, training data and metrics), including
+the graph the weights were trained in (padding, dilation). A checkpoint that records no graph was
+written before the graph modes existed, so it is read as :data:`LEGACY_GRAPH` (the shipped
+``artifacts/checkpoints`` are such files and stay as they are).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from safetensors.torch import save_file
 
 from .data.labelme import CLASSES
 from .errors import CheckpointError
-from .models.cmsnet import ArrangementConfig, CMSNet
+from .models.cmsnet import LEGACY_GRAPH, ArrangementConfig, CMSNet
 
 NORMALISATION = {"scale": 1 / 127.5, "offset": -1.0, "formula": "x/127.5 - 1", "channels": "RGB"}
 
@@ -68,6 +71,7 @@ def save_checkpoint(
     sidecar = {
         "arrangement": config.name,
         "config": config.model_dump(),
+        "graph": {"padding": config.padding, "dilation": config.dilation},
         "class_names": list(class_names),
         "input_size": list(config.input_size),
         "normalisation": NORMALISATION,
@@ -125,10 +129,16 @@ def load_checkpoint(
     if raw is None and expected is None:
         raise CheckpointError("no arrangement recorded in the file or its sidecar", path)
     try:
-        stored = ArrangementConfig.model_validate_json(raw) if raw else expected
-    except ValueError as exc:
+        recorded = json.loads(raw) if raw else None
+        if not isinstance(recorded, dict | None):
+            raise ValueError("not a JSON object")
+        stored = (
+            ArrangementConfig.model_validate({**LEGACY_GRAPH, **recorded})
+            if recorded is not None
+            else expected.model_copy(update=LEGACY_GRAPH)  # type: ignore[union-attr]
+        )
+    except ValueError as exc:  # json.JSONDecodeError and pydantic's ValidationError are both
         raise CheckpointError(f"recorded arrangement is invalid: {exc}", path) from None
-    assert stored is not None
     if expected is not None:
         differs = {
             key: (getattr(stored, key), getattr(expected, key))

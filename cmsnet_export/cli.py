@@ -122,6 +122,35 @@ def train(
         say(f"[green]wrote {cfg.output}[/green]: test mIoU {100 * (test['miou'] or 0):.1f} %")
 
 
+@app.command("import-keras")
+def import_keras_(
+    weights: Annotated[Path, typer.Argument(help="Keras weights: .h5/.hdf5, .weights.h5, .keras")],
+    arrangement: Annotated[str, typer.Option("--arrangement", help="CM0 … CM8")],
+    out: Annotated[Path, typer.Option("--out", help="checkpoint to write (.safetensors)")],
+    classes: Annotated[
+        int | None, typer.Option("--classes", min=2, help="expected classes (the file says)")
+    ] = None,
+    input: Annotated[
+        str, typer.Option("--input", help="HxW the network runs at (TensorFlow's padding follows)")
+    ] = "483x769",
+) -> None:
+    """Keras/TensorFlow CMSNet weights → a checkpoint (+ sidecar with provenance), no TensorFlow."""
+    from .checkpoint import save_checkpoint
+    from .keras_import import import_keras
+
+    if out.suffix != ".safetensors":
+        raise CmsnetError("--out must end in .safetensors", out)
+    ckpt = import_keras(weights, arrangement, classes, _size(input))
+    save_checkpoint(ckpt.model, out, ckpt.class_names, ckpt.meta)
+    prov = ckpt.meta["provenance"]
+    say(
+        f"[green]wrote {out}[/green]: {ckpt.config.name}, {ckpt.config.num_classes} classes at "
+        f"{input}, {len(prov['layer_map'])} variables from {prov['format']} "
+        f"(Keras {prov['keras_version'] or 'version not recorded'}), "
+        f"{ckpt.config.padding} padding, {ckpt.config.dilation} dilation"
+    )
+
+
 @app.command("eval")
 def eval_(
     model: Annotated[Path, typer.Argument(help="checkpoint (.safetensors) or ONNX file")],

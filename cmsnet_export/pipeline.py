@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from .bench import cpu_name, fresh_process_memory_mb, sha256
-from .checkpoint import load_checkpoint
+from .checkpoint import Checkpoint, load_checkpoint
 from .data.kamino import Frame, load_frames
 from .data.sample import builtin_sample, resolve_data
 from .errors import CmsnetError
@@ -31,8 +31,9 @@ from .evaluate import evaluate
 from .latency import peak_rss_mb, time_interleaved
 from .metrics import ConfusionMatrix, scores
 from .models import arrangement, count_macs, count_params, count_params_keras, layer_table
+from .models.cmsnet import DEFAULT_INPUT
 from .onnx_graph import conv_macs, io_description
-from .recipe import Recipe, load_recipe, recipe_as_dict
+from .recipe import ModelRef, Recipe, load_recipe, recipe_as_dict
 from .report.markdown import write_markdown
 from .runtimes import OrtPredictor, TorchPredictor
 from .steps import STEPS, StepContext
@@ -143,20 +144,29 @@ def run_recipe(
     return final
 
 
-def build_context(recipe: Recipe, workdir: Path, log: Log = print) -> StepContext:
-    """Checkpoint, data and eval frames of a recipe, ready for its steps (benchmarks use it too)."""
-    checkpoint = load_checkpoint(
-        recipe.model.checkpoint, allow_pickle=recipe.model.allow_legacy_checkpoint
-    )
-    if (
-        recipe.model.arrangement
-        and checkpoint.config.name != arrangement(recipe.model.arrangement).name
-    ):
+def load_model(ref: ModelRef) -> Checkpoint:
+    """The recipe's reference network: a checkpoint, or Keras weights imported as import-keras does."""
+    if ref.keras_weights is not None:
+        from .keras_import import import_keras
+
+        assert ref.arrangement is not None  # the recipe schema demands it
+        return import_keras(
+            ref.keras_weights, ref.arrangement, ref.num_classes, ref.input_size or DEFAULT_INPUT
+        )
+    assert ref.checkpoint is not None
+    checkpoint = load_checkpoint(ref.checkpoint, allow_pickle=ref.allow_legacy_checkpoint)
+    if ref.arrangement and checkpoint.config.name != arrangement(ref.arrangement).name:
         raise CmsnetError(
             f"checkpoint holds {checkpoint.config.name}, but the recipe's model.arrangement is "
-            f"{recipe.model.arrangement}",
-            recipe.model.checkpoint,
+            f"{ref.arrangement}",
+            ref.checkpoint,
         )
+    return checkpoint
+
+
+def build_context(recipe: Recipe, workdir: Path, log: Log = print) -> StepContext:
+    """Checkpoint, data and eval frames of a recipe, ready for its steps (benchmarks use it too)."""
+    checkpoint = load_model(recipe.model)
     input_size = checkpoint.config.input_size
     data = (
         resolve_data(recipe.data.root, strict=recipe.data.strict)
@@ -178,6 +188,7 @@ def build_context(recipe: Recipe, workdir: Path, log: Log = print) -> StepContex
         seed=recipe.seed,
         threads=recipe.report.latency.threads,
         log=log,
+        model_meta=checkpoint.meta,
     )
 
 
@@ -223,9 +234,10 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
         "model": {
             "arrangement": config.name,
             "config": config.model_dump(mode="json"),
-            "checkpoint": str(recipe.model.checkpoint),
-            "training": _training_summary(recipe.model.checkpoint),
-            "checkpoint_sha256": sha256(recipe.model.checkpoint),
+            "checkpoint": str(recipe.model.source),
+            "training": _training_summary(ctx.model_meta),
+            "checkpoint_sha256": sha256(recipe.model.source),
+            **_provenance(ctx.model_meta),
             "params": count_params(reference),
             "params_keras": count_params_keras(reference),
             "macs": sum(r.macs for r in reference_layers),
@@ -354,13 +366,16 @@ def _write_html(
     write_html(report, workdir / "report.html", examples=(images, labels, results))
 
 
-def _training_summary(checkpoint: Path) -> dict[str, Any]:
+def _training_summary(meta: dict[str, Any]) -> dict[str, Any]:
     """What the checkpoint's sidecar says about how it was trained (for traceability)."""
-    sidecar = checkpoint.with_suffix(".json")
-    if not sidecar.is_file():
-        return {}
-    meta = json.loads(sidecar.read_text())
     return {k: meta.get(k) for k in ("seed", "epochs", "steps", "data") if k in meta}
+
+
+def _provenance(meta: dict[str, Any]) -> dict[str, Any]:
+    """Where imported weights came from (the layer map stays in the checkpoint's sidecar)."""
+    if "provenance" not in meta:
+        return {}
+    return {"provenance": {k: v for k, v in meta["provenance"].items() if k != "layer_map"}}
 
 
 def _drop(reference: float | None, artifact: float | None) -> float | None:

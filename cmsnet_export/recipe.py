@@ -12,7 +12,7 @@ import hashlib
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, model_validator
 
 from .config_io import format_validation_error, read_yaml, validate
 from .errors import RecipeError
@@ -25,11 +25,41 @@ class _Strict(BaseModel):
 
 
 class ModelRef(_Strict):
-    checkpoint: Path
-    arrangement: str | None = Field(None, description="expected arrangement, e.g. CM3; checked")
+    checkpoint: Path | None = Field(None, description="a safetensors checkpoint")
+    keras_weights: Path | None = Field(
+        None, description="Keras weights (.h5, .weights.h5, .keras), imported as import-keras does"
+    )
+    arrangement: str | None = Field(
+        None, description="expected arrangement, e.g. CM3; checked (needed with keras_weights)"
+    )
+    num_classes: int | None = Field(
+        None, ge=2, description="keras_weights only: expected classes (the file says)"
+    )
+    input_size: tuple[int, int] | None = Field(
+        None, description="keras_weights only: HxW the network runs at (default 483x769)"
+    )
     allow_legacy_checkpoint: bool = Field(
         False, description="read a .pt/.pth with torch.load(weights_only=True)"
     )
+
+    @model_validator(mode="after")
+    def _one_source(self) -> ModelRef:
+        if (self.checkpoint is None) == (self.keras_weights is None):
+            raise ValueError("give exactly one of checkpoint and keras_weights")
+        if self.keras_weights is not None and self.arrangement is None:
+            raise ValueError("keras_weights needs arrangement (the file does not say which)")
+        if self.checkpoint is not None and (self.num_classes or self.input_size):
+            raise ValueError(
+                "num_classes and input_size belong to keras_weights (a checkpoint records them)"
+            )
+        return self
+
+    @property
+    def source(self) -> Path:
+        """The file the weights come from."""
+        source = self.checkpoint or self.keras_weights
+        assert source is not None
+        return source
 
 
 class DataRef(_Strict):
@@ -131,7 +161,8 @@ def load_recipe(path: str | Path) -> tuple[Recipe, str]:
     steps = _parse_steps(raw.get("steps"), path)
     recipe = validate({**raw, "steps": []}, Recipe, path).model_copy(update={"steps": steps})
     base = path.resolve().parent
-    recipe.model.checkpoint = _resolve(recipe.model.checkpoint, base)  # type: ignore[assignment]
+    recipe.model.checkpoint = _resolve(recipe.model.checkpoint, base)
+    recipe.model.keras_weights = _resolve(recipe.model.keras_weights, base)
     recipe.data.root = _resolve(recipe.data.root, base)
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
     return recipe, digest

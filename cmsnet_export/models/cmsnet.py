@@ -14,6 +14,7 @@ from torch import nn
 
 from ..errors import CmsnetError
 from .heads import ASPP, GPP, SPP, Pyramid, Shortcut, conv_bn_relu, resize
+from .mobilenetv2 import Dilation, Padding
 
 PyramidName = Literal["gpp", "spp", "aspp"]
 BackboneName = Literal["mobilenetv2", "resnet50", "vgg16"]
@@ -21,6 +22,10 @@ Output = Literal["softmax", "logits", "argmax"]
 
 PROJECTION_CHANNELS = 256
 DEFAULT_INPUT = (483, 769)
+
+#: The graph of checkpoints that record no graph mode: this package trained those before the
+#: modes existed, with PyTorch's symmetric padding and DeepLab's dilation pattern.
+LEGACY_GRAPH: dict[str, str] = {"padding": "symmetric", "dilation": "deeplab"}
 
 
 class ArrangementConfig(BaseModel):
@@ -35,6 +40,21 @@ class ArrangementConfig(BaseModel):
     num_classes: int = Field(10, ge=2)
     input_size: tuple[int, int] = DEFAULT_INPUT
     dropout: float = Field(0.1, ge=0.0, lt=1.0)
+    # The graph the weights were trained in. Weights fit only the graph they were trained in:
+    # at 483×769 block 1's input is 242 rows, which TensorFlow pads (0, 1) and PyTorch (1, 1).
+    # The defaults are what a Keras file of the thesis's code needs; the MobileNetV2 backbone
+    # honours them (ResNet-50 and VGG-16 here always pad symmetrically).
+    padding: Padding = Field(
+        "tensorflow",
+        description="tensorflow: stride-2 convs padded as TensorFlow/Keras do (extra row/column "
+        "bottom/right on an even side); symmetric: as PyTorch does",
+    )
+    dilation: Dilation = Field(
+        "keras",
+        description="keras: the block that loses its stride keeps rate 1 and its padding, as the "
+        "thesis's Keras code builds it (OS8: block 13 at rate 1); deeplab: it takes the rate of "
+        "the blocks before it (OS8: block 13 at rate 2)",
+    )
 
     @model_validator(mode="after")
     def _shortcut_needs_os16(self) -> ArrangementConfig:
@@ -47,10 +67,9 @@ class ArrangementConfig(BaseModel):
 
     @property
     def name(self) -> str:
+        same_layers = {"num_classes", "input_size", "padding", "dilation"}
         for name, row in ARRANGEMENTS.items():
-            if row.model_dump(exclude={"num_classes", "input_size"}) == self.model_dump(
-                exclude={"num_classes", "input_size"}
-            ):
+            if row.model_dump(exclude=same_layers) == self.model_dump(exclude=same_layers):
                 return name
         shortcut = "+shortcut" if self.shortcut else ""
         return f"{self.backbone}-os{self.output_stride}-{self.pyramid}{shortcut}"
@@ -89,7 +108,7 @@ def build_backbone(config: ArrangementConfig) -> nn.Module:
     if config.backbone == "mobilenetv2":
         from .mobilenetv2 import MobileNetV2Backbone
 
-        return MobileNetV2Backbone(config.output_stride)
+        return MobileNetV2Backbone(config.output_stride, config.padding, config.dilation)
     if config.backbone == "resnet50":
         from .resnet import ResNet50Backbone
 

@@ -57,3 +57,5 @@ class StepContext:
     notes: list[str] = field(default_factory=list)
     extra_files: dict[str, Path] = field(default_factory=dict)
     precision: str = "fp32"
+    #: the reference's checkpoint sidecar (training facts; ``provenance`` of imported weights)
+    model_meta: dict[str, Any] = field(default_factory=dict)
