@@ -10,7 +10,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def kamino_root() -> Path:
     """The handful of real Kamino frames (``$KAMINO_ROOT`` or ``<repo>/../shared/kamino``)."""
     root = Path(os.environ.get("KAMINO_ROOT", REPO.parent / "shared" / "kamino"))
