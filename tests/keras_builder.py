@@ -75,9 +75,14 @@ def build_cmsnet(
         for i, rate in enumerate((6, 12, 18) if output_stride == 16 else (12, 24, 36)):
             branches.append(
                 _conv_bn_relu(
-                    keras, x, 256, f"aspp_{i}_expand", kernel_size=3, padding="same",
+                    keras,
+                    x,
+                    256,
+                    f"aspp_{i}_expand",
+                    kernel_size=3,
+                    padding="same",
                     dilation_rate=rate,
-                )  # fmt: skip
+                )
             )
         branches.append(_conv_bn_relu(keras, x, 256, "aspp_n_expand"))
     else:

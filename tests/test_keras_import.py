@@ -59,7 +59,9 @@ class KerasRun:
 def frames(kamino_root: Path) -> dict[str, np.ndarray]:
     """A real Kamino frame at each test size, normalised as the thesis does (H×W×3)."""
     frame = scan_kamino(kamino_root).frames[0]
-    return {k: load_frame(frame, size)[0].astype(np.float32) / 127.5 - 1 for k, size in SIZES.items()}
+    return {
+        k: load_frame(frame, size)[0].astype(np.float32) / 127.5 - 1 for k, size in SIZES.items()
+    }
 
 
 @pytest.fixture(scope="session")
@@ -140,7 +142,9 @@ def test_imported_onnx_matches_tensorflow(
     assert ([0, 1, 1, 1] if size == "thesis" else [0, 0, 1, 1]) in pads
 
 
-def test_keras2_full_model_h5(keras_cmsnet: Any, frames: dict[str, np.ndarray], tmp_path: Path) -> None:
+def test_keras2_full_model_h5(
+    keras_cmsnet: Any, frames: dict[str, np.ndarray], tmp_path: Path
+) -> None:
     run = keras_cmsnet("CM5", "even")
     full = tmp_path / "cm5-full.h5"
     run.model.save(full)
