@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from cmsnet_export.cli import main
 from cmsnet_export.errors import CmsnetError
 from cmsnet_export.models import ARRANGEMENTS, ArrangementConfig, arrangement, build
+from cmsnet_export.models.cmsnet import LEGACY_GRAPH
+from cmsnet_export.models.mobilenetv2 import block_patterns
+from cmsnet_export.models.padding import TFPaddedConv2d, same_pads
 
 # Keras-style counts (thousands, truncated) from the thesis, 10 classes.
 THESIS_PARAMS_K = {
@@ -119,3 +124,77 @@ def test_other_backbones_dilate_the_same_way(backbone: str) -> None:
     shortcut = build(ArrangementConfig(backbone=backbone, shortcut=True, input_size=(64, 96)))  # type: ignore[arg-type]
     with torch.no_grad():
         assert shortcut.eval()(x).shape == (1, 10, 64, 96)
+
+
+# --- graph modes (TensorFlow padding, Keras dilation), without TensorFlow -----------------------
+
+
+@pytest.mark.parametrize(
+    ("size", "pads"),
+    [(483, (1, 1)), (769, (1, 1)), (242, (0, 1)), (385, (1, 1)), (240, (0, 1)), (1, (1, 1))],
+)
+def test_tensorflow_same_pads_put_the_odd_row_at_the_bottom(size: int, pads: tuple) -> None:
+    # a stride-2 3×3 conv: TensorFlow pads an odd side (1, 1) and an even side (0, 1)
+    assert same_pads(size, kernel=3, stride=2) == pads
+    assert same_pads(size, kernel=3, stride=1) == (1, 1)
+
+
+@pytest.mark.parametrize(("height", "width"), [(8, 12), (9, 13), (8, 13)])
+def test_tf_padded_conv_samples_tensorflows_grid(height: int, width: int) -> None:
+    """A centre-tap kernel reads the pixel under each window's centre: with pads (0, 1) an even
+    side's centres are the odd rows, with (1, 1) an odd side's are the even rows."""
+    conv = TFPaddedConv2d(1, 1, 3, 2, 0, bias=False, pad_stride=2)
+    with torch.no_grad():
+        conv.weight.zero_()
+        conv.weight[0, 0, 1, 1] = 1.0
+        x = torch.randn(1, 1, height, width)
+        y = conv(x)
+    rows = slice(1, None, 2) if height % 2 == 0 else slice(0, None, 2)
+    cols = slice(1, None, 2) if width % 2 == 0 else slice(0, None, 2)
+    torch.testing.assert_close(y, x[..., rows, cols], rtol=0, atol=0)
+
+
+def test_keras_dilation_keeps_the_destrided_block_at_rate_1() -> None:
+    keras, deeplab = block_patterns(8, "keras"), block_patterns(8, "deeplab")
+    assert [(p.stride, p.dilation) for p in keras[6:8]] == [(1, 1), (1, 2)]
+    assert {p.dilation for p in keras[7:13]} == {2} and {p.dilation for p in keras[14:]} == {4}
+    assert (keras[13].stride, keras[13].dilation) == (1, 1)  # the thesis's code: rate 1
+    assert (deeplab[13].stride, deeplab[13].dilation) == (1, 2)  # its docstring, and DeepLab
+    assert [p.dilation for p in block_patterns(16, "keras")[13:]] == [1, 2, 2, 2]
+    # the built network carries the pattern in its depthwise convs
+    blocks = build("CM0", input_size=SMALL).backbone.blocks
+    assert [blocks[i].conv[1][0].dilation for i in (12, 13, 14)] == [(2, 2), (1, 1), (4, 4)]
+    legacy = build(ArrangementConfig(output_stride=8, **LEGACY_GRAPH)).backbone.blocks
+    assert legacy[13].conv[1][0].dilation == (2, 2)
+
+
+def test_tensorflow_padding_is_in_the_exported_convs_pads(tmp_path: Path) -> None:
+    """CM1 (SPP, whose pooling window comes from the feature size) in TensorFlow padding exports,
+    the padding folded into each Conv's asymmetric pads, and runs as PyTorch does."""
+    import onnx
+    import onnxruntime as ort
+
+    from cmsnet_export.steps.base import StepContext
+    from cmsnet_export.steps.export import ExportConfig
+    from cmsnet_export.steps.export import apply as export
+
+    size = (67, 97)  # the stem's output is 34×49: block 1 is padded (0, 1) high, (1, 1) wide
+    model = build("CM1", input_size=size).eval()
+    model.output = "logits"
+    ctx = StepContext(
+        model=model, reference=model, class_names=[], input_size=size, workdir=tmp_path,
+        data=None, eval_frames=[], load=None,  # type: ignore[arg-type]
+    )  # fmt: skip
+    export(ExportConfig(opset=17, simplify=True), ctx)
+    graph = onnx.load(str(ctx.onnx_path))
+    assert not [n.op_type for n in graph.graph.node if n.op_type == "Pad"]
+    pads = [
+        list(a.ints) for n in graph.graph.node if n.op_type == "Conv"
+        for a in n.attribute if a.name == "pads"
+    ]  # fmt: skip
+    assert [1, 1, 1, 1] in pads and [0, 1, 1, 1] in pads  # (top, left, bottom, right)
+    x = torch.randn(1, 3, *size)
+    session = ort.InferenceSession(str(ctx.onnx_path), providers=["CPUExecutionProvider"])
+    (ours,) = session.run(None, {"image": x.numpy()})
+    with torch.no_grad():
+        np.testing.assert_allclose(ours, model(x).numpy(), rtol=0, atol=1e-4)

@@ -4,11 +4,19 @@ PyTorch pads a conv symmetrically; TensorFlow's ``same`` padding (and Keras Mobi
 ``ZeroPadding2D`` before a ``valid`` stride-2 conv) puts the odd extra row or column at the
 bottom/right. On an even side a stride-2 3×3 conv is padded (0, 1), not (1, 1): the two sample
 different grids, and every later layer differs. The pad depends on the input's size, so it is
-computed from the tensor at run time; at export the sizes are static and the exporter writes
-constants, which onnxsim folds into the Conv's own (asymmetric) ``pads``.
+computed from the tensor at run time (the tracer records the ``int()`` sizes, and so the pads, as
+constants), and the exported ``Pad`` is folded by onnxsim into the Conv's own asymmetric ``pads``.
+
+The ``Pad`` is written by :class:`_ConstantPad`'s symbolic, not by the TorchScript exporter's own
+``aten::pad`` symbolic: that one rebuilds even constant pads as a Shape/ConstantOfShape/Concat/
+Slice/Transpose chain which its shape inference does not fold, so the Pad's output, and every
+shape after it, is symbolic while the graph is exported; an op that needs a constant from a shape
+there (SPP's average-pool window, taken from the feature size) then cannot be exported.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -48,4 +56,21 @@ class TFPaddedConv2d(nn.Conv2d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # int(): the pads are part of the graph's structure, not a computation on the input
         pads = self.tf_pads(int(x.shape[-2]), int(x.shape[-1]))
-        return super().forward(F.pad(x, pads))
+        padded = _ConstantPad.apply(x, pads) if torch.onnx.is_in_onnx_export() else F.pad(x, pads)
+        return super().forward(padded)
+
+
+class _ConstantPad(torch.autograd.Function):
+    """``F.pad`` whose ONNX form is one ``Pad`` with a constant ``pads`` input (see the module
+    docstring for why); used only while exporting, so it needs no backward."""
+
+    @staticmethod
+    def forward(ctx: object, x: torch.Tensor, pads: tuple[int, int, int, int]) -> torch.Tensor:
+        return F.pad(x, pads)
+
+    @staticmethod
+    def symbolic(g: Any, x: Any, pads: tuple[int, int, int, int]) -> Any:
+        left, right, top, bottom = pads
+        # ONNX order: every axis's begin, then every axis's end (N, C, H, W)
+        onnx_pads = torch.tensor([0, 0, top, left, 0, 0, bottom, right], dtype=torch.int64)
+        return g.op("Pad", x, g.op("Constant", value_t=onnx_pads), mode_s="constant")
