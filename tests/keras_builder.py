@@ -28,7 +28,8 @@ ROWS = {
 }  # fmt: skip
 
 
-def _backbone(keras: ModuleType, size: tuple[int, int], output_stride: int) -> Any:
+def build_backbone(keras: ModuleType, size: tuple[int, int], output_stride: int) -> Any:
+    """Keras's MobileNetV2 at ``size``, its strides removed and later blocks dilated."""
     base = keras.applications.MobileNetV2(
         weights=None, include_top=False, input_shape=(*size, 3), alpha=1.0
     )
@@ -62,12 +63,21 @@ def _conv_bn_relu(keras: ModuleType, x: Any, filters: int, name: str, **conv: An
 
 
 def build_cmsnet(
-    keras: ModuleType, arrangement: str, size: tuple[int, int], classes: int = 10
+    keras: ModuleType,
+    arrangement: str,
+    size: tuple[int, int],
+    classes: int = 10,
+    backbone: Any = None,
 ) -> tuple[Any, Any]:
-    """(model with the softmax, the same model's logits at full resolution)."""
+    """(model with the softmax, the same model's logits at full resolution).
+
+    ``backbone`` (from :func:`build_backbone`, at this size and output stride) is shared rather
+    than built again: the arrangements of one stride differ only in their heads.
+    """
     L = keras.layers
     output_stride, pyramid, shortcut = ROWS[arrangement]
-    backbone = _backbone(keras, size, output_stride)
+    if backbone is None:
+        backbone = build_backbone(keras, size, output_stride)
     x = backbone.get_layer("block_16_project_BN").output
     fh, fw, channels = (int(d) for d in x.shape[1:])
     branches = []
@@ -112,12 +122,16 @@ def build_cmsnet(
     return model, keras.Model(backbone.input, logits)
 
 
-def randomise(model: Any, seed: int) -> None:
-    """Random weights, BatchNorm statistics included, at a scale that keeps activations O(1)."""
+def randomise(model: Any, seed: int, keep: Any = None) -> None:
+    """Random weights, BatchNorm statistics included, at a scale that keeps activations O(1).
+
+    The layers of ``keep`` (a shared backbone, randomised once) are left as they are.
+    """
     rng = np.random.default_rng(seed)
+    kept = {id(layer) for layer in keep.layers} if keep is not None else set()
     for layer in model.layers:
         values = layer.get_weights()
-        if not values:
+        if not values or id(layer) in kept:
             continue
         if type(layer).__name__ == "BatchNormalization":
             c = values[0].shape

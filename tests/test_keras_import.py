@@ -26,6 +26,7 @@ tf_keras = pytest.importorskip("tf_keras")
 
 import onnx  # noqa: E402
 import onnxruntime as ort  # noqa: E402
+import torch  # noqa: E402
 
 from cmsnet_export.checkpoint import load_checkpoint  # noqa: E402
 from cmsnet_export.cli import main  # noqa: E402
@@ -35,7 +36,7 @@ from cmsnet_export.steps.export import ExportConfig  # noqa: E402
 from cmsnet_export.steps.export import apply as export  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from keras_builder import ROWS, build_cmsnet, randomise, spread_labels  # noqa: E402
+from keras_builder import ROWS, build_backbone, build_cmsnet, randomise, spread_labels  # noqa: E402
 
 # The thesis's parameter table (Keras count_params, 10 classes), as in the README's zoo table.
 THESIS_PARAMS = {
@@ -66,14 +67,21 @@ def frames(kamino_root: Path) -> dict[str, np.ndarray]:
 
 @pytest.fixture(scope="session")
 def keras_cmsnet(frames: dict[str, np.ndarray], tmp_path_factory: pytest.TempPathFactory) -> Any:
-    """``get(name, size_key)``: built once per session, on one Keras backbone per stride and size."""
+    """``get(name, size_key)``: built once per session, on one Keras backbone per stride and size
+    (randomised once; each arrangement's heads get their own random weights)."""
     folder = tmp_path_factory.mktemp("keras")
     runs: dict[tuple[str, str], KerasRun] = {}
+    backbones: dict[tuple[int, str], Any] = {}
 
     def get(name: str, size: str) -> KerasRun:
         if (name, size) not in runs:
-            model, logits_model = build_cmsnet(tf_keras, name, SIZES[size])
-            randomise(model, seed=len(runs))
+            stride = ROWS[name][0]
+            if (stride, size) not in backbones:
+                backbones[stride, size] = build_backbone(tf_keras, SIZES[size], stride)
+                randomise(backbones[stride, size], seed=100 + len(backbones))
+            backbone = backbones[stride, size]
+            model, logits_model = build_cmsnet(tf_keras, name, SIZES[size], backbone=backbone)
+            randomise(model, seed=len(runs), keep=backbone)
             spread_labels(model, logits_model, frames[size])
             path = folder / f"{name}-{size}.h5"
             model.save_weights(path)
@@ -102,6 +110,15 @@ def onnx_logits(checkpoint: Path, workdir: Path, image: np.ndarray) -> tuple[np.
     session = ort.InferenceSession(str(ctx.onnx_path), providers=["CPUExecutionProvider"])
     (out,) = session.run(None, {"image": image.transpose(2, 0, 1)[None].copy()})
     return out[0].transpose(1, 2, 0), onnx.load(str(ctx.onnx_path))
+
+
+def assert_same_tensors(a: Path, b: Path) -> None:
+    """Two checkpoints imported from two formats of one Keras model hold the very same tensors,
+    so one export against TensorFlow proves both formats."""
+    ta, tb = load_checkpoint(a).model.state_dict(), load_checkpoint(b).model.state_dict()
+    assert ta.keys() == tb.keys()
+    differ = [k for k in ta if not torch.equal(ta[k], tb[k])]
+    assert not differ, differ
 
 
 def assert_same_network(ours: np.ndarray, keras: np.ndarray) -> None:
@@ -142,19 +159,19 @@ def test_imported_onnx_matches_tensorflow(
     assert ([0, 1, 1, 1] if size == "thesis" else [0, 0, 1, 1]) in pads
 
 
-def test_keras2_full_model_h5(
-    keras_cmsnet: Any, frames: dict[str, np.ndarray], tmp_path: Path
-) -> None:
+def test_keras2_full_model_h5(keras_cmsnet: Any, tmp_path: Path) -> None:
+    """A full-model ``.h5`` (weights under ``model_weights/``) imports to exactly the tensors of
+    the same model's ``save_weights`` file, which the test above proves against TensorFlow."""
     run = keras_cmsnet("CM5", "even")
     full = tmp_path / "cm5-full.h5"
     run.model.save(full)
-    out = tmp_path / "cm5.safetensors"
+    out, weights_only = tmp_path / "cm5.safetensors", tmp_path / "cm5-weights.safetensors"
     import_cli(full, "CM5", SIZES["even"], out)
+    import_cli(run.weights, "CM5", SIZES["even"], weights_only)
     assert json.loads(out.with_suffix(".json").read_text())["provenance"]["format"] == (
         "keras-h5-model"
     )
-    ours, _ = onnx_logits(out, tmp_path / "onnx", frames["even"])
-    assert_same_network(ours, run.logits)
+    assert_same_tensors(out, weights_only)
 
 
 def test_keras3_weights_h5_and_keras_archive(frames: dict[str, np.ndarray], tmp_path: Path) -> None:
@@ -166,13 +183,16 @@ def test_keras3_weights_h5_and_keras_archive(frames: dict[str, np.ndarray], tmp_
     args = [sys.executable, str(builder), "CM6", str(h), str(w), str(tmp_path), str(tmp_path / "frame.npy")]  # fmt: skip
     subprocess.run(args, env=env, check=True, capture_output=True, timeout=600)
     assert (tmp_path / "keras_version").read_text().startswith("3.")
-    keras_logits = np.load(tmp_path / "logits.npy")
+    outs = {}
     for name, fmt in (("model.weights.h5", "keras3-weights-h5"), ("model.keras", "keras3-archive")):
-        out = tmp_path / f"{name}.safetensors"
-        import_cli(tmp_path / name, "CM6", SIZES["even"], out)
-        assert json.loads(out.with_suffix(".json").read_text())["provenance"]["format"] == fmt
-        ours, _ = onnx_logits(out, tmp_path / f"onnx-{name}", frames["even"])
-        assert_same_network(ours, keras_logits)
+        outs[name] = tmp_path / f"{name}.safetensors"
+        import_cli(tmp_path / name, "CM6", SIZES["even"], outs[name])
+        sidecar = json.loads(outs[name].with_suffix(".json").read_text())
+        assert sidecar["provenance"]["format"] == fmt
+    # the .weights.h5 against Keras 3's own predict; the archive holds the same weights file
+    ours, _ = onnx_logits(outs["model.weights.h5"], tmp_path / "onnx", frames["even"])
+    assert_same_network(ours, np.load(tmp_path / "logits.npy"))
+    assert_same_tensors(outs["model.keras"], outs["model.weights.h5"])
 
 
 def _edit_copy(source: Path, target: Path, edit: Any) -> Path:
