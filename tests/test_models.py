@@ -168,9 +168,11 @@ def test_keras_dilation_keeps_the_destrided_block_at_rate_1() -> None:
     assert legacy[13].conv[1][0].dilation == (2, 2)
 
 
-def test_tensorflow_padding_is_in_the_exported_convs_pads(tmp_path: Path) -> None:
-    """CM1 (SPP, whose pooling window comes from the feature size) in TensorFlow padding exports,
-    the padding folded into each Conv's asymmetric pads, and runs as PyTorch does."""
+@pytest.mark.parametrize("padding", ["tensorflow", "symmetric"])
+def test_padding_is_in_the_exported_convs_pads(padding: str, tmp_path: Path) -> None:
+    """CM1 (SPP, whose pooling window comes from the feature size) exports in either padding,
+    with a dynamic batch, the padding in each Conv's own pads (asymmetric where TensorFlow pads
+    (0, 1)), and runs as PyTorch does."""
     import onnx
     import onnxruntime as ort
 
@@ -178,22 +180,23 @@ def test_tensorflow_padding_is_in_the_exported_convs_pads(tmp_path: Path) -> Non
     from cmsnet_export.steps.export import ExportConfig
     from cmsnet_export.steps.export import apply as export
 
-    size = (67, 97)  # the stem's output is 34×49: block 1 is padded (0, 1) high, (1, 1) wide
-    model = build("CM1", input_size=size).eval()
+    size = (67, 97)  # the stem's output is 34×49: TensorFlow pads block 1 (0, 1) high, (1, 1) wide
+    model = build(arrangement("CM1", input_size=size, padding=padding)).eval()
     model.output = "logits"
     ctx = StepContext(
         model=model, reference=model, class_names=[], input_size=size, workdir=tmp_path,
         data=None, eval_frames=[], load=None,  # type: ignore[arg-type]
     )  # fmt: skip
-    export(ExportConfig(opset=17, simplify=True), ctx)
+    export(ExportConfig(opset=17, simplify=True, dynamic_batch=True), ctx)
     graph = onnx.load(str(ctx.onnx_path))
     assert not [n.op_type for n in graph.graph.node if n.op_type == "Pad"]
     pads = [
         list(a.ints) for n in graph.graph.node if n.op_type == "Conv"
         for a in n.attribute if a.name == "pads"
     ]  # fmt: skip
-    assert [1, 1, 1, 1] in pads and [0, 1, 1, 1] in pads  # (top, left, bottom, right)
-    x = torch.randn(1, 3, *size)
+    assert [1, 1, 1, 1] in pads  # (top, left, bottom, right)
+    assert ([0, 1, 1, 1] in pads) == (padding == "tensorflow")
+    x = torch.randn(2, 3, *size)
     session = ort.InferenceSession(str(ctx.onnx_path), providers=["CPUExecutionProvider"])
     (ours,) = session.run(None, {"image": x.numpy()})
     with torch.no_grad():

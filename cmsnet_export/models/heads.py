@@ -51,7 +51,10 @@ class PooledBranch(nn.Module):
     """Average pool over a window of 1/``bins`` of the feature size → 1×1 conv → back to size.
 
     ``bins=1`` is global average pooling (GPP's image-level branch). The window is derived from
-    the feature size at run time, so the branch works at any input size.
+    the feature size at run time, so the branch works at any input size; it is structure, as in
+    Keras (whose ``AveragePooling2D`` fixes it when the model is built), so the ONNX tracer records
+    it as a constant (``int()``): a window computed from traced sizes is constant only where the
+    exporter knows the whole shape, not with a dynamic batch, and ONNX's AveragePool needs one.
     """
 
     def __init__(self, cin: int, cout: int, bins: int) -> None:
@@ -64,7 +67,7 @@ class PooledBranch(nn.Module):
         if self.bins == 1:
             pooled = x.mean(dim=(2, 3), keepdim=True)
         else:
-            kernel = (max(1, size[0] // self.bins), max(1, size[1] // self.bins))
+            kernel = (max(1, int(size[0]) // self.bins), max(1, int(size[1]) // self.bins))
             pooled = F.avg_pool2d(x, kernel, kernel)
         return resize(self.conv(pooled), size)
 
