@@ -26,7 +26,7 @@ import numpy as np
 
 from .artefact_metadata import update_file
 from .bench import cpu_name, fresh_process_memory_mb, sha256
-from .checkpoint import load_checkpoint
+from .checkpoint import Checkpoint, load_checkpoint
 from .data.kamino import Frame, load_frames
 from .data.sample import builtin_sample, resolve_data
 from .errors import CmsnetError
@@ -34,8 +34,9 @@ from .evaluate import evaluate
 from .latency import peak_rss_mb, time_interleaved
 from .metrics import ConfusionMatrix, scores
 from .models import arrangement, count_macs, count_params, count_params_keras, layer_table
+from .models.cmsnet import DEFAULT_INPUT
 from .onnx_graph import conv_macs, io_description
-from .recipe import Recipe, load_recipe, recipe_as_dict
+from .recipe import ModelRef, Recipe, load_recipe, recipe_as_dict
 from .report.markdown import write_markdown
 from .runtimes import OrtPredictor, TorchPredictor
 from .steps import STEPS, StepContext
@@ -206,20 +207,29 @@ def run_recipe(
     return final
 
 
-def build_context(recipe: Recipe, workdir: Path, log: Log = print) -> StepContext:
-    """Checkpoint, data and eval frames of a recipe, ready for its steps (benchmarks use it too)."""
-    checkpoint = load_checkpoint(
-        recipe.model.checkpoint, allow_pickle=recipe.model.allow_legacy_checkpoint
-    )
-    if (
-        recipe.model.arrangement
-        and checkpoint.config.name != arrangement(recipe.model.arrangement).name
-    ):
+def load_model(ref: ModelRef) -> Checkpoint:
+    """The recipe's reference network: a checkpoint, or Keras weights imported as import-keras does."""
+    if ref.keras_weights is not None:
+        from .keras_import import import_keras
+
+        assert ref.arrangement is not None  # the recipe schema demands it
+        return import_keras(
+            ref.keras_weights, ref.arrangement, ref.num_classes, ref.input_size or DEFAULT_INPUT
+        )
+    assert ref.checkpoint is not None
+    checkpoint = load_checkpoint(ref.checkpoint, allow_pickle=ref.allow_legacy_checkpoint)
+    if ref.arrangement and checkpoint.config.name != arrangement(ref.arrangement).name:
         raise CmsnetError(
             f"checkpoint holds {checkpoint.config.name}, but the recipe's model.arrangement is "
-            f"{recipe.model.arrangement}",
-            recipe.model.checkpoint,
+            f"{ref.arrangement}",
+            ref.checkpoint,
         )
+    return checkpoint
+
+
+def build_context(recipe: Recipe, workdir: Path, log: Log = print) -> StepContext:
+    """Checkpoint, data and eval frames of a recipe, ready for its steps (benchmarks use it too)."""
+    checkpoint = load_model(recipe.model)
     input_size = checkpoint.config.input_size
     data = (
         resolve_data(recipe.data.root, strict=recipe.data.strict)
@@ -241,6 +251,7 @@ def build_context(recipe: Recipe, workdir: Path, log: Log = print) -> StepContex
         seed=recipe.seed,
         threads=recipe.report.latency.threads,
         log=log,
+        model_meta=checkpoint.meta,
     )
 
 
@@ -266,9 +277,9 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
         )
     assert ctx.onnx_path is not None
     artifact = ctx.onnx_path
-    provenance = _provenance(recipe, recipe_sha)
+    fingerprints = _fingerprints(recipe, recipe_sha, ctx.model_meta)
     for path in {p for p in (artifact, ctx.float_onnx_path) if p is not None}:
-        update_file(path, **provenance)
+        update_file(path, **fingerprints)
     torch_model_macs = count_macs(ctx.model, input_size)  # type: ignore[arg-type]
     reference_layers = layer_table(reference, input_size)  # type: ignore[arg-type]
     onnx_macs = conv_macs(ctx.float_onnx_path or artifact)
@@ -289,9 +300,10 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
         "model": {
             "arrangement": config.name,
             "config": config.model_dump(mode="json"),
-            "checkpoint": str(recipe.model.checkpoint),
-            "training": _training_summary(recipe.model.checkpoint),
-            "checkpoint_sha256": sha256(recipe.model.checkpoint),
+            "checkpoint": str(recipe.model.source),
+            "training": _training_summary(ctx.model_meta),
+            "checkpoint_sha256": fingerprints["checkpoint"]["sha256"],
+            **_provenance(ctx.model_meta),
             "params": count_params(reference),
             "params_keras": count_params_keras(reference),
             "macs": sum(r.macs for r in reference_layers),
@@ -420,14 +432,11 @@ def _write_html(
     write_html(report, workdir / "report.html", examples=(images, labels, results))
 
 
-def _provenance(recipe: Recipe, recipe_sha: str) -> dict[str, Any]:
+def _fingerprints(recipe: Recipe, recipe_sha: str, meta: dict[str, Any]) -> dict[str, Any]:
     """Recipe and checkpoint fingerprints for the artefact's metadata (and the Keras source's,
     when the checkpoint was imported from one and its sidecar says so)."""
-    checkpoint: dict[str, Any] = {"sha256": sha256(recipe.model.checkpoint)}
-    sidecar = recipe.model.checkpoint.with_suffix(".json")
-    source = (
-        json.loads(sidecar.read_text()).get("provenance", {}) if sidecar.is_file() else {}
-    ) or {}
+    checkpoint: dict[str, Any] = {"sha256": sha256(recipe.model.source)}
+    source = meta.get("provenance") or {}
     if source.get("source_sha256"):
         checkpoint["source"] = {
             "path": str(source.get("source")),
@@ -437,13 +446,16 @@ def _provenance(recipe: Recipe, recipe_sha: str) -> dict[str, Any]:
     return {"recipe": {"name": recipe.name, "sha256": recipe_sha}, "checkpoint": checkpoint}
 
 
-def _training_summary(checkpoint: Path) -> dict[str, Any]:
+def _training_summary(meta: dict[str, Any]) -> dict[str, Any]:
     """What the checkpoint's sidecar says about how it was trained (for traceability)."""
-    sidecar = checkpoint.with_suffix(".json")
-    if not sidecar.is_file():
-        return {}
-    meta = json.loads(sidecar.read_text())
     return {k: meta.get(k) for k in ("seed", "epochs", "steps", "data") if k in meta}
+
+
+def _provenance(meta: dict[str, Any]) -> dict[str, Any]:
+    """Where imported weights came from (the layer map stays in the checkpoint's sidecar)."""
+    if "provenance" not in meta:
+        return {}
+    return {"provenance": {k: v for k, v in meta["provenance"].items() if k != "layer_map"}}
 
 
 def _drop(reference: float | None, artifact: float | None) -> float | None:
