@@ -18,7 +18,7 @@ import shutil
 import signal
 import time
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
@@ -45,26 +45,44 @@ Log = Callable[[str], None]
 
 @contextmanager
 def output_lock(final: Path) -> Iterator[None]:
-    """One writer per output folder: a second run fails clearly instead of corrupting the first."""
+    """One writer per output folder: a second run fails clearly instead of corrupting the first.
+
+    The lock file is removed on the way out (a failed run leaves the output folder as it found
+    it, a created one included); a run that opened the file just before another removed it
+    locks an unlinked file, so it checks it holds the file that is still there, and retries.
+    """
+    created = not final.parent.exists()
     final.parent.mkdir(parents=True, exist_ok=True)
     lock_path = final.parent / f".{final.name}.lock"
-    with open(lock_path, "a+") as lock:
+    while True:
+        lock = open(lock_path, "a+")  # noqa: SIM115 (closed below, after the unlink)
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             lock.seek(0)
             holder = lock.read().strip() or "another process"
+            lock.close()
             raise CmsnetError(
                 f"another run ({holder}) is writing this output; try again later", final
             ) from None
+        try:
+            if os.stat(lock_path).st_ino == os.fstat(lock.fileno()).st_ino:
+                break
+        except FileNotFoundError:
+            pass
+        lock.close()
+    try:
         lock.seek(0)
         lock.truncate()
         lock.write(f"pid {os.getpid()}")
         lock.flush()
-        try:
-            yield
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
+        yield
+    finally:
+        lock_path.unlink(missing_ok=True)  # still locked: no other run holds this inode
+        lock.close()
+        if created:
+            with suppress(OSError):  # not empty: the artefact was published
+                final.parent.rmdir()
 
 
 @contextmanager
@@ -201,6 +219,11 @@ def run_recipe(
         try:
             _run(recipe, recipe_sha, tmp, log)
             _publish(tmp, final)
+        except CmsnetError as exc:
+            if exc.path is not None:
+                raise
+            # a step's own error (a budget not met, a split it cannot use): the recipe asked
+            raise type(exc)(exc.message, path) from None
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
     return final

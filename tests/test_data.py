@@ -267,8 +267,11 @@ def test_iter_frames_skips_corrupt_with_a_warning(tmp_path: Path, caplog) -> Non
 def test_zero_usable_frames_is_an_error(tmp_path: Path) -> None:
     make_tree(tmp_path, n_good=0, n_bad=2)
     frames = scan_kamino(tmp_path).frames
-    with pytest.raises(DataError, match="no usable frame in"):
+    with pytest.raises(
+        DataError, match=r"no usable frame \(split train; 2 frame\(s\) tried\)"
+    ) as err:
         list(iter_frames(frames, None, warn=lambda _: None))
+    assert err.value.path == str(tmp_path)
     with pytest.raises(DataError, match="no usable frame"):
         list(iter_frames([], None))
 
@@ -425,8 +428,9 @@ def test_split_lists_and_empty_split(tmp_path: Path) -> None:
     ]
     assert {f.split for f in data.frames} - {"test"} <= {"train", "val"}
     empty = KaminoSet(root=tmp_path, frames=[f for f in data.frames if f.split != "val"])
-    with pytest.raises(DataError, match=r"split 'val' of .* has no frames"):
+    with pytest.raises(DataError, match=r"split 'val' has no frames") as err:
         empty.split("val")
+    assert err.value.path == str(tmp_path)
 
 
 def test_manifest_gives_condition_dust_and_split(tmp_path: Path) -> None:

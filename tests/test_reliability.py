@@ -97,8 +97,8 @@ def test_kill_during_calibration_publishes_nothing(
     proc.wait(timeout=60)
     assert proc.returncode != 0
     assert not (out / "calib").exists()
-    if sig == signal.SIGTERM:
-        assert not [p for p in out.iterdir() if p.name.startswith(".calib.tmp")]
+    if sig == signal.SIGTERM:  # cleaned on the way out: not even the --out folder it created
+        assert not out.exists()
 
 
 def _publish_window_run(tmp_path: Path, checkpoint: Path, data: Path, out: Path) -> Path:

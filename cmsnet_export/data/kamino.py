@@ -79,7 +79,7 @@ class KaminoSet:
         """The frames of one split; an empty split is an error (nothing to train/evaluate on)."""
         frames = [f for f in self.frames if f.split == name]
         if not frames:
-            raise DataError(f"split {name!r} of {self.root} has no frames")
+            raise DataError(f"split {name!r} has no frames", self.root)
         return frames
 
     def counts(self) -> dict[str, Any]:
@@ -351,7 +351,7 @@ def iter_frames(
         usable += 1
         yield frame, image, label
     if not usable:
-        raise DataError(f"no usable frame in {_describe(seen)}")
+        raise _no_usable_frame(seen)
 
 
 def load_frames(
@@ -518,10 +518,13 @@ def _read_list(list_path: Path, rows: Mapping[str, Any], strict: bool) -> list[s
     return found
 
 
-def _describe(frames: Sequence[Frame]) -> str:
+def _no_usable_frame(frames: Sequence[Frame]) -> DataError:
+    """The error naming the Kamino root the frames came from (the file a user has to look at)."""
     if not frames:
-        return "an empty frame list"
+        return DataError("no usable frame in an empty frame list")
     first = frames[0]
     root = first.path.parents[len(PurePosixPath(first.rel).parts) - 1]
     splits = sorted({f.split for f in frames})
-    return f"{root} (split {', '.join(splits)}; {len(frames)} frame(s) tried)"
+    return DataError(
+        f"no usable frame (split {', '.join(splits)}; {len(frames)} frame(s) tried)", root
+    )
