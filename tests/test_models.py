@@ -6,6 +6,7 @@ import json
 
 import pytest
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from cmsnet_export.cli import main
 from cmsnet_export.errors import CmsnetError
@@ -37,7 +38,11 @@ def test_info_json_reproduces_thesis_table(name: str, capsys: pytest.CaptureFixt
     assert (d["output_stride"], d["pyramid"], d["shortcut"]) == (
         cfg.output_stride, cfg.pyramid, cfg.shortcut,
     )  # fmt: skip
-    assert d["macs"] == sum(row["macs"] for row in d["layers"]) > 0
+    # counted independently: torch's FLOP counter (2 FLOPs per multiply-accumulate)
+    model = build(name, input_size=(65, 97)).eval()
+    with FlopCounterMode(display=False) as counter, torch.no_grad():
+        model(torch.zeros(1, 3, 65, 97))
+    assert d["macs"] == counter.get_flop_counts()["Global"][torch.ops.aten.convolution] // 2 > 0
 
 
 def test_macs_at_full_size_match_hand_count_of_the_stem() -> None:

@@ -74,8 +74,8 @@ def test_kill_during_timing_keeps_previous_artefact(
     assert proc.returncode != 0
     assert (out / "slow" / "report.json").read_bytes() == before  # the previous one, intact
     leftovers = [p.name for p in out.iterdir() if p.name.startswith(".slow.tmp")]
-    if sig == signal.SIGTERM:
-        assert leftovers == []  # cleaned on the way out
+    # cleaned on the way out after a SIGTERM; a SIGKILLed run leaves it for the next run
+    assert len(leftovers) == (0 if sig == signal.SIGTERM else 1), leftovers
     # a SIGKILLed run's hidden folder never looks finished, and the next run removes it
     main([str(good), "--out", str(out)])
     assert not [p for p in out.iterdir() if p.name.startswith(".slow.tmp")]
