@@ -135,6 +135,8 @@ def test_kill_inside_the_publishing_window_leaves_a_whole_artefact(
     proc = subprocess.Popen(
         [sys.executable, "-m", "cmsnet_export", str(second), "--out", str(out)],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+        # a shell's background job ignores SIGINT, and Python then never raises KeyboardInterrupt
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
     deadline = time.time() + 120
     while not marker.exists() and proc.poll() is None and time.time() < deadline:
