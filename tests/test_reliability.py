@@ -74,8 +74,8 @@ def test_kill_during_timing_keeps_previous_artefact(
     assert proc.returncode != 0
     assert (out / "slow" / "report.json").read_bytes() == before  # the previous one, intact
     leftovers = [p.name for p in out.iterdir() if p.name.startswith(".slow.tmp")]
-    if sig == signal.SIGTERM:
-        assert leftovers == []  # cleaned on the way out
+    # cleaned on the way out after a SIGTERM; a SIGKILLed run leaves it for the next run
+    assert len(leftovers) == (0 if sig == signal.SIGTERM else 1), leftovers
     # a SIGKILLed run's hidden folder never looks finished, and the next run removes it
     main([str(good), "--out", str(out)])
     assert not [p for p in out.iterdir() if p.name.startswith(".slow.tmp")]
@@ -97,8 +97,8 @@ def test_kill_during_calibration_publishes_nothing(
     proc.wait(timeout=60)
     assert proc.returncode != 0
     assert not (out / "calib").exists()
-    if sig == signal.SIGTERM:
-        assert not [p for p in out.iterdir() if p.name.startswith(".calib.tmp")]
+    if sig == signal.SIGTERM:  # cleaned on the way out: not even the --out folder it created
+        assert not out.exists()
 
 
 def _publish_window_run(tmp_path: Path, checkpoint: Path, data: Path, out: Path) -> Path:
@@ -135,6 +135,8 @@ def test_kill_inside_the_publishing_window_leaves_a_whole_artefact(
     proc = subprocess.Popen(
         [sys.executable, "-m", "cmsnet_export", str(second), "--out", str(out)],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+        # a shell's background job ignores SIGINT, and Python then never raises KeyboardInterrupt
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
     deadline = time.time() + 120
     while not marker.exists() and proc.poll() is None and time.time() < deadline:
