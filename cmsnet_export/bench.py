@@ -163,6 +163,7 @@ class LoadedModel:
         if inp.type not in _ORT_DTYPES:
             raise CmsnetError(f"input {inp.name!r} has unsupported type {inp.type}", path)
         self.dtype = np.dtype(_ORT_DTYPES[inp.type])
+        self.metadata = session.get_modelmeta().custom_metadata_map
         self.providers = session.get_providers()
         self.runtime = f"onnxruntime {ort.__version__} " + ",".join(self.providers)
         name = self.input_name
@@ -187,6 +188,9 @@ class LoadedModel:
             compiled = core.compile_model(model, device, options)
         except Exception as exc:  # OpenVINO raises RuntimeError subclasses for bad graphs
             raise CmsnetError(f"OpenVINO cannot compile the model: {exc}", path) from None
+        # OpenVINO's ONNX reader keeps metadata_props in the model's rt_info under "framework"
+        framework = model.get_rt_info()["framework"] if model.has_rt_info("framework") else {}
+        self.metadata = {k: v.astype(str) for k, v in framework.items()}
         port = compiled.inputs[0]
         pshape = port.get_partial_shape()
         self.input_name = port.get_any_name()
@@ -199,6 +203,37 @@ class LoadedModel:
 
     def batch_is_static(self) -> bool:
         return isinstance(self.shape[0], int) and self.shape[0] > 0
+
+
+#: The artefact metadata's entry prefix (cmsnet_export/artefact_metadata.py; repeated here so
+#: this file runs alone on a target).
+METADATA_PREFIX = "cmsnet."
+
+
+def describe_input(runner: LoadedModel, path: Path) -> dict[str, Any] | None:
+    """What the artefact's own metadata says it is, checked against the graph bench times.
+
+    Timing feeds random data of the graph's input type, so preprocessing changes no number; but
+    a graph whose input contradicts its metadata (say float32 where it claims uint8 NHWC) is not
+    the artefact the report describes, and timing it would measure the wrong thing.
+    """
+    fields = {
+        k[len(METADATA_PREFIX) :]: json.loads(v)
+        for k, v in runner.metadata.items()
+        if k.startswith(METADATA_PREFIX)
+    }
+    if "input" not in fields:
+        return None
+    spec = fields["input"]
+    channels = runner.shape[3] if spec.get("layout") == "NHWC" else runner.shape[1]
+    if spec.get("dtype") != str(runner.dtype) or channels not in (3, None):
+        raise CmsnetError(
+            f"its metadata says the input is {spec.get('dtype')} {spec.get('layout')}, but the "
+            f"graph takes {runner.dtype} {runner.shape}",
+            path,
+        )
+    keys = ("arrangement", "precision", "target", "input", "output", "calibration")
+    return {k: fields.get(k) for k in keys}
 
 
 def random_input(
@@ -255,6 +290,13 @@ def bench(
     if not batches or any(b < 1 for b in batches):
         raise CmsnetError(f"batch sizes must be ≥ 1, got {list(batches)}")
     runner = LoadedModel(path, runtime, providers, threads)
+    description = describe_input(runner, path)
+    if description is None:
+        print(
+            f"bench: {path}: no cmsnet-export metadata; timing the graph's own input type "
+            f"({runner.dtype} {runner.shape})",
+            file=sys.stderr,
+        )
     first = int(runner.shape[0]) if runner.batch_is_static() else 1
     runner.run(random_input(runner.shape, runner.dtype, first, seed))
     # what the session holds once loaded and warmed on one frame: weights, arena, kernels
@@ -277,6 +319,7 @@ def bench(
         "artifact": str(path),
         "artifact_sha256": sha256(path),
         "artifact_bytes": path.stat().st_size,
+        "artifact_description": description,
         "runtime": runner.runtime,
         "threads": threads,
         "iterations": iterations,

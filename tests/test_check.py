@@ -129,6 +129,10 @@ def test_bench_json_fields(
     assert result["device"]["providers"] == ["CPUExecutionProvider"]
     assert result["latency"]["1"]["iterations"] == 3 and result["latency"]["1"]["fps"] > 0
     assert result["input"] == {"name": "image", "dtype": "float32", "shape": [1, 3, 65, 97]}
+    # the artefact's own metadata, read by bench itself (it runs without the package)
+    description = result["artifact_description"]
+    assert description["arrangement"] == "CM3" and description["precision"] == "fp32"
+    assert description["input"]["layout"] == "NCHW" and description["input"]["dtype"] == "float32"
     assert "4" not in result["latency"] and "static batch of 1" in result["skipped"]["4"]
     assert "batch 4: not timed: the graph has a static batch of 1" in capsys.readouterr().err
     assert result["date"] and result["threads"] == 1
@@ -137,6 +141,8 @@ def test_bench_json_fields(
     assert isinstance(result["memory"]["runtime_mb"], float) and result["memory"]["runtime_mb"] >= 0
     # a dynamic-batch uint8 NHWC graph is timed at every batch, on camera-like bytes
     dyn = bench(dynamic_uint8_graph(tmp_path / "dyn.onnx"), iterations=2, warmup=0, threads=1)
+    assert "dyn.onnx: no cmsnet-export metadata" in capsys.readouterr().err
+    assert dyn["artifact_description"] is None
     assert set(dyn["latency"]) == {"1", "4"} and not dyn["skipped"]
     assert dyn["latency"]["4"]["batch"] == 4 and dyn["input"]["shape"] == ["batch", 16, 24, 3]
     x = random_input(["batch", 16, 24, 3], np.dtype(np.uint8), 4)
@@ -190,6 +196,7 @@ def test_timing_harness_keeps_the_heap_mapped() -> None:
 @pytest.mark.skipif(not HAS_OPENVINO, reason="openvino is not installed (the [openvino] extra)")
 def test_bench_openvino(artefact: Path) -> None:
     result = bench(artefact, runtime="openvino", iterations=2, warmup=1, threads=1)
+    assert result["artifact_description"]["arrangement"] == "CM3"  # OpenVINO's rt_info
     assert result["runtime"].startswith("openvino ") and result["device"]["providers"] == ["CPU"]
     assert result["runtime"].endswith("(f32)")
     assert result["latency"]["1"]["iterations"] == 2 and "4" in result["skipped"]
@@ -252,3 +259,19 @@ def test_runtime_that_cannot_load_the_artefact_fails_the_check(
     assert result["failures"] == [
         "openvino-cpu cannot run the artefact: OpenVINO cannot compile the model: unsupported op"
     ]
+
+
+def test_bench_refuses_a_graph_that_contradicts_its_metadata(
+    artefact: Path, tmp_path: Path
+) -> None:
+    """An artefact whose metadata says uint8 NHWC but whose graph takes float32 is not timed."""
+    from cmsnet_export.artefact_metadata import InputSpec, metadata_of, set_metadata
+
+    model = onnx.load(str(artefact))
+    meta = metadata_of(model)
+    assert meta is not None
+    set_metadata(model, meta.model_copy(update={"input": InputSpec.of("uint8_nhwc")}))
+    lying = tmp_path / "lying.onnx"
+    onnx.save(model, str(lying))
+    with pytest.raises(CmsnetError, match="metadata says the input is uint8 NHWC"):
+        bench(lying, iterations=1, warmup=0, threads=1)
