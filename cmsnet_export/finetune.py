@@ -1,68 +1,187 @@
-"""A short fine-tune of a converted network on the train split (after an output-stride change).
+"""The one recovery fine-tune, after a lossy step (prune, block/branch removal, output stride).
 
-Targets are the ground-truth labels, or, with ``distill``, the original network's own
-predictions, which needs no annotation at all.
+``distill`` trains the changed network to reproduce the logits of the network as the checkpoint
+held it (``ctx.reference``, which the pipeline keeps unmodified for the accuracy comparison
+anyway): KL divergence of temperature-softened class distributions, optionally mixed with the
+labels' cross-entropy (``alpha``). The teacher labels every pixel of every augmented crop, so no
+annotation limits it. ``labels`` trains on the ground truth alone.
+
+The KL to the teacher and the label agreement with it are measured on held-out frames (``val``)
+before and after every epoch; with ``keep_best`` the epoch closest to the teacher there is kept
+(early stopping that never looks at the eval split).
 """
 
 from __future__ import annotations
 
+import copy
 import math
-from typing import Any, Literal
+import time
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from .data.kamino import normalise_batch
 from .errors import CmsnetError
+from .models.cmsnet import CMSNet
 from .progress import progress_bar
-from .steps.base import StepContext
 from .train import AugmentConfig, augment_batch
 
+if TYPE_CHECKING:  # the steps package imports this module: no import back at run time
+    from .steps.base import StepContext
 
-def finetune(
-    ctx: StepContext,
-    epochs: int,
-    lr: float,
-    batch_size: int,
-    targets: Literal["labels", "distill"] = "labels",
-) -> dict[str, Any]:
-    frames, images, labels = ctx.load(ctx.data.split("train"))
-    if len(images) < 2:
-        raise CmsnetError("fine-tuning needs at least 2 usable train frames")
-    if targets == "distill":
-        with torch.inference_mode():
-            ctx.reference.output = "argmax"
-            from .data.kamino import normalise_batch
 
-            labels = np.concatenate(
-                [
-                    ctx.reference(torch.from_numpy(normalise_batch(images[i : i + 1]))).numpy()
-                    for i in range(len(images))
-                ]
-            ).astype(np.uint8)
-            ctx.reference.output = "softmax"
-    model = ctx.model
-    output = model.output
-    model.output = "logits"
-    optimizer = torch.optim.SGD(model.parameters(), lr=lr, momentum=0.9)
-    steps = epochs * math.ceil(len(images) / batch_size)
-    augment = AugmentConfig()
-    losses = []
-    with progress_bar() as bar:
-        task = bar.add_task("fine-tuning", total=steps, info="")
-        for step in range(steps):
-            rng = np.random.default_rng([ctx.seed, step])
-            idx = rng.choice(len(images), size=max(2, min(batch_size, len(images))), replace=False)
-            x, y = augment_batch(images[idx], labels[idx], augment, rng)
-            for group in optimizer.param_groups:
-                group["lr"] = lr * (1 - step / steps) ** 0.9
-            model.train()
-            loss = F.cross_entropy(model(x), y)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            losses.append(loss.item())
-            bar.update(task, advance=1, info=f"loss {loss.item():.3f}")
+class FrameSelection(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    split: str = "train"
+    count: int | None = Field(None, ge=1, description="at most this many frames (default: all)")
+
+
+class FinetuneOptions(BaseModel):
+    """The fine-tune's options: the ``finetune`` step's config and ``output_stride.finetune``."""
+
+    model_config = ConfigDict(extra="forbid")
+    epochs: int | None = Field(None, ge=1, description="passes over the frames (default 1)")
+    steps: int | None = Field(None, ge=1, description="optimizer steps instead of epochs")
+    lr: float = Field(0.001, gt=0, description="SGD (momentum 0.9) start rate, poly decay")
+    batch_size: int = Field(4, ge=1)
+    targets: Literal["distill", "labels"] = Field(
+        "distill", description="the unmodified network's logits (KL), or the ground truth"
+    )
+    temperature: float = Field(2.0, gt=0, description="softens both distributions (distill)")
+    alpha: float = Field(0.0, ge=0, le=1, description="weight of the labels' CE (distill)")
+    frames: FrameSelection = FrameSelection()
+    val: FrameSelection | None = Field(
+        FrameSelection(split="val", count=8),
+        description="held-out frames for KL/agreement with the teacher per epoch; null: none",
+    )
+    keep_best: bool = Field(False, description="keep the epoch with the lowest val KL")
+    crop: tuple[int, int] | None = Field(
+        (241, 385), description="training crop (h, w); null: whole frames"
+    )
+
+    @model_validator(mode="after")
+    def _one_length(self) -> FinetuneOptions:
+        if self.epochs is not None and self.steps is not None:
+            raise ValueError("give epochs or steps, not both")
+        if self.keep_best and self.val is None:
+            raise ValueError("keep_best needs val frames")
+        return self
+
+
+def _logits(model: CMSNet, x: torch.Tensor, size: torch.Size | None = None) -> torch.Tensor:
+    y = model.logits(x)
+    return (
+        y if size is None or y.shape[-2:] == size else F.interpolate(y, size=size, mode="bilinear")
+    )
+
+
+def kl_to_teacher(
+    student: torch.Tensor, teacher: torch.Tensor, temperature: float = 1.0
+) -> torch.Tensor:
+    """Mean per-pixel KL(teacher ‖ student) of softened distributions, scaled by T² (Hinton)."""
+    t = F.log_softmax(teacher / temperature, dim=1)
+    s = F.log_softmax(student / temperature, dim=1)
+    return F.kl_div(s, t, log_target=True, reduction="none").sum(1).mean() * temperature**2
+
+
+@torch.no_grad()
+def agreement_with_teacher(model: CMSNet, teacher: CMSNet, images: np.ndarray) -> dict[str, float]:
+    """KL (T = 1) and share of equal labels between the student and the teacher, frame by frame."""
     model.eval()
-    model.output = output
-    return {"frames": len(frames), "steps": steps, "targets": targets, "final_loss": losses[-1]}
+    kl, same = 0.0, 0.0
+    for i in range(len(images)):
+        x = torch.from_numpy(normalise_batch(images[i : i + 1]))
+        s = model.logits(x)
+        t = _logits(teacher, x, s.shape[-2:])
+        kl += float(kl_to_teacher(s, t))
+        same += float((s.argmax(1) == t.argmax(1)).float().mean())
+    return {"kl": kl / len(images), "agreement": same / len(images)}
+
+
+def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
+    """Fine-tune ``ctx.model`` in place; returns the numbers for the report."""
+    selected = ctx.data.split(config.frames.split)[: config.frames.count]
+    frames, images, labels = ctx.load(selected)
+    if len(images) < 2:
+        raise CmsnetError(f"fine-tuning needs at least 2 usable {config.frames.split} frames")
+    val_images = (
+        ctx.load(ctx.data.split(config.val.split)[: config.val.count])[1] if config.val else None
+    )
+    model, teacher = ctx.model, ctx.reference.eval()
+    per_epoch = math.ceil(len(images) / config.batch_size)
+    total = config.steps or (config.epochs or 1) * per_epoch
+    optimizer = torch.optim.SGD(model.parameters(), lr=config.lr, momentum=0.9)
+    augment = AugmentConfig(crop=config.crop)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(ctx.threads)
+    history: list[dict[str, float]] = []
+    if val_images is not None:
+        history.append({"epoch": 0, **agreement_with_teacher(model, teacher, val_images)})
+    best = (history[0]["kl"], copy.deepcopy(model.state_dict())) if config.keep_best else None
+    epoch_seconds: list[float] = []
+    wall, cpu = time.perf_counter(), time.process_time()
+    epoch_start = wall
+    loss = torch.zeros(())
+    try:
+        with progress_bar() as bar:
+            task = bar.add_task("fine-tuning", total=total, info="")
+            for step in range(total):
+                rng = np.random.default_rng([ctx.seed, step])
+                size = max(2, min(config.batch_size, len(images)))
+                idx = rng.choice(len(images), size=size, replace=False)
+                x, y = augment_batch(images[idx], labels[idx], augment, rng)
+                for group in optimizer.param_groups:
+                    group["lr"] = config.lr * (1 - step / total) ** 0.9
+                # BN frozen (eval mode): batch statistics of a few crops are noisier than the
+                # checkpoint's running ones, and train-mode BN drifted a tiny net away from its teacher
+                model.eval()
+                student = model.logits(x)
+                if config.targets == "distill":
+                    with torch.no_grad():
+                        target = _logits(teacher, x, student.shape[-2:])
+                    loss = (1 - config.alpha) * kl_to_teacher(student, target, config.temperature)
+                    if config.alpha:
+                        loss = loss + config.alpha * _label_loss(student, y)
+                else:
+                    loss = _label_loss(student, y)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                bar.update(task, advance=1, info=f"loss {loss.item():.4f}")
+                if (step + 1) % per_epoch == 0 or step + 1 == total:
+                    now = time.perf_counter()
+                    epoch_seconds.append(round(now - epoch_start, 2))
+                    epoch_start = now
+                    if val_images is not None:
+                        row = agreement_with_teacher(model, teacher, val_images)
+                        history.append({"epoch": len(epoch_seconds), **row})
+                        if best is not None and row["kl"] < best[0]:
+                            best = (row["kl"], copy.deepcopy(model.state_dict()))
+    finally:
+        torch.set_num_threads(threads)
+        model.eval()
+    if best is not None:
+        model.load_state_dict(best[1])
+    return {
+        "frames": len(frames),
+        "split": config.frames.split,
+        "steps": total,
+        "targets": config.targets,
+        "final_loss": float(loss.detach()),
+        "epoch_seconds": epoch_seconds,
+        "wall_seconds": round(time.perf_counter() - wall, 1),
+        "cpu_seconds": round(time.process_time() - cpu, 1),
+        "threads": ctx.threads,
+        "val": history,
+        "kept_epoch": (
+            min(history, key=lambda r: r["kl"])["epoch"] if best is not None else len(epoch_seconds)
+        ),
+    }
+
+
+def _label_loss(student: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy at the labels' resolution (the logits are upsampled as at inference)."""
+    return F.cross_entropy(F.interpolate(student, size=labels.shape[-2:], mode="bilinear"), labels)

@@ -26,7 +26,7 @@ from .bench import cpu_name, fresh_process_memory_mb, sha256
 from .checkpoint import load_checkpoint
 from .data.kamino import Frame, load_frames
 from .data.sample import builtin_sample, resolve_data
-from .errors import CmsnetError
+from .errors import CmsnetError, RecipeError
 from .evaluate import evaluate
 from .latency import peak_rss_mb, time_interleaved
 from .metrics import ConfusionMatrix, scores
@@ -138,6 +138,10 @@ def run_recipe(
         try:
             _run(recipe, recipe_sha, tmp, log)
             _publish(tmp, final)
+        except RecipeError as exc:
+            if exc.path is not None:
+                raise
+            raise RecipeError(exc.message, path) from None  # a step's refusal names the recipe
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
     return final

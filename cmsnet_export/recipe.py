@@ -102,6 +102,14 @@ def _check_order(steps: list[Step], path: Path) -> None:
     if len(exports) != 1:
         raise RecipeError(f"steps: exactly one 'export' step is needed, found {len(exports)}", path)
     (at,) = exports
+    tuned = [i for i, s in enumerate(steps) if s.name == "finetune"]
+    if tuned and not any(s.config.lossy for s in steps[: tuned[0]]):
+        raise RecipeError(
+            f"steps.{tuned[0]}: 'finetune' needs a lossy step before it (prune, remove of "
+            "residual_blocks or pyramid_branches, output_stride); after exact steps the network "
+            "already equals its teacher",
+            path,
+        )
     for i, step in enumerate(steps):
         level = STEPS[step.name].level
         if level == "torch" and i > at:

@@ -244,7 +244,16 @@ def test_checkpoint_tensors_must_match(tmp_path: Path) -> None:
 
 def test_json_schema_lists_every_step() -> None:
     schema = json.dumps(json_schema())
-    for step in ("remove", "fuse_bn", "output_stride", "export", "quantize", "fp16"):
+    for step in (
+        "remove",
+        "fuse_bn",
+        "output_stride",
+        "prune",
+        "finetune",
+        "export",
+        "quantize",
+        "fp16",
+    ):
         assert f'"{step}"' in schema
 
 
@@ -255,6 +264,6 @@ def test_shipped_recipes_validate(path: Path) -> None:
     recipe, digest = load_recipe(path)
     assert recipe.name == path.stem and len(digest) == 64
     assert recipe.model.checkpoint.name in ("cm3.safetensors", "cm0.safetensors")
-    assert [s.name for s in recipe.steps][:2] == ["remove", "fuse_bn"] or recipe.steps[
-        0
-    ].name == "output_stride"
+    names = [s.name for s in recipe.steps]
+    exact_first = names[:2] == ["remove", "fuse_bn"] or names[0] == "output_stride"
+    assert exact_first or names[:4] == ["remove", "prune", "finetune", "fuse_bn"]

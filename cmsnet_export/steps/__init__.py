@@ -6,7 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from . import export, fuse_bn, output_stride, remove
+from . import export, finetune, fuse_bn, output_stride, prune, remove
 from .base import Level, StepConfig, StepContext, StepResult
 
 
@@ -29,6 +29,8 @@ def _registry() -> dict[str, StepSpec]:
         "remove": _spec("torch", remove, remove.RemoveConfig),
         "fuse_bn": _spec("torch", fuse_bn, fuse_bn.FuseBnConfig),
         "output_stride": _spec("torch", output_stride, output_stride.OutputStrideConfig),
+        "prune": _spec("torch", prune, prune.PruneConfig),
+        "finetune": _spec("torch", finetune, finetune.FinetuneConfig),
         "export": _spec("export", export, export.ExportConfig),
         "quantize": _spec("onnx", quantize, quantize.QuantizeConfig),
         "fp16": _spec("onnx", fp16, fp16.Fp16Config),

@@ -28,6 +28,11 @@ class StepConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
+    @property
+    def lossy(self) -> bool:
+        """Whether the step changes the network's outputs (what a ``finetune`` step recovers)."""
+        return False
+
 
 @dataclass
 class StepResult:

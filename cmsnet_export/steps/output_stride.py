@@ -2,35 +2,30 @@
 
 The backbone's stride/dilation pattern is moved to the zoo definition of the new stride and ASPP
 rates are rescaled (12/24/36 ↔ 6/12/18); every tensor keeps its shape, so the weights carry over.
-An optional short fine-tune recovers what the new stride costs.
+An optional short fine-tune recovers what the new stride costs (the same mechanism as the
+``finetune`` step; ``output_stride: {to: 16, finetune: {...}}`` is shorthand for that step after
+this one).
 """
 
 from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
-
 from ..errors import RecipeError
+from ..finetune import FinetuneOptions, finetune
 from ..models.cmsnet import CMSNet
 from ..models.heads import ASPP
 from ..models.mobilenetv2 import MobileNetV2Backbone, set_output_stride
 from .base import StepConfig, StepContext, StepResult
 
 
-class FinetuneConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    epochs: int = Field(1, ge=1)
-    lr: float = Field(0.001, gt=0)
-    batch_size: int = Field(4, ge=1)
-    targets: Literal["labels", "distill"] = Field(
-        "labels", description="ground truth, or the original network's predictions"
-    )
-
-
 class OutputStrideConfig(StepConfig):
     to: Literal[8, 16]
-    finetune: FinetuneConfig | None = None
+    finetune: FinetuneOptions | None = None
+
+    @property
+    def lossy(self) -> bool:
+        return True
 
 
 def convert(model: CMSNet, output_stride: int) -> None:
@@ -50,8 +45,5 @@ def apply(config: OutputStrideConfig, ctx: StepContext) -> StepResult:
     convert(ctx.model, config.to)
     checks: dict[str, object] = {"from": before, "to": config.to}
     if config.finetune is not None:
-        from ..finetune import finetune
-
-        ft = config.finetune
-        checks["finetune"] = finetune(ctx, ft.epochs, ft.lr, ft.batch_size, ft.targets)
+        checks["finetune"] = finetune(ctx, config.finetune)
     return StepResult(summary=f"output stride {before} → {config.to}", checks=checks)

@@ -31,6 +31,10 @@ class RemoveConfig(StepConfig):
         default_factory=list, description="pyramid branches to drop (lossy)"
     )
 
+    @property
+    def lossy(self) -> bool:
+        return bool(self.residual_blocks or self.pyramid_branches)
+
 
 def _drop_residual_blocks(model: nn.Module, indices: list[int]) -> list[str]:
     blocks = getattr(model.backbone, "blocks", None)

@@ -1,0 +1,28 @@
+"""Recover what a lossy step cost: fine-tune on the train split, distilled from the checkpoint.
+
+The recipe loader only accepts it after a lossy step (``prune``, ``remove`` of residual blocks or
+pyramid branches, ``output_stride``): after exact steps alone the student already equals its
+teacher, and label training would be a training run, which ``cmsnet-export train`` is for.
+"""
+
+from __future__ import annotations
+
+from ..finetune import FinetuneOptions, finetune
+from .base import StepConfig, StepContext, StepResult
+
+
+class FinetuneConfig(FinetuneOptions, StepConfig):
+    """The fine-tune's options as a recipe step."""
+
+
+def apply(config: FinetuneConfig, ctx: StepContext) -> StepResult:
+    checks = finetune(ctx, config)
+    summary = f"fine-tuned {checks['steps']} steps on {checks['frames']} {checks['split']} frames"
+    summary += f" ({checks['targets']}, {checks['cpu_seconds'] / 60:.1f} CPU min)"
+    if len(checks["val"]) > 1:
+        first, last = checks["val"][0], checks["val"][-1]
+        summary += (
+            f"; val KL to the teacher {first['kl']:.4f} → {last['kl']:.4f}, label agreement "
+            f"{100 * first['agreement']:.2f} → {100 * last['agreement']:.2f} %"
+        )
+    return StepResult(summary=summary, checks=checks)

@@ -1,0 +1,24 @@
+# CM0 (output stride 8) with 40 % of its expansion, pyramid and projection channels pruned: OS8's
+# finer labels at a lower cost (conv MACs 12.35 → about 7.4 G at 483×769), distilled back towards
+# the unpruned CM0 on the train split. FP32 artefact.
+name: cm0_pruned
+model:
+  checkpoint: ../artifacts/checkpoints/cm0.safetensors
+  arrangement: CM0
+data:
+  root: null
+  eval_split: test
+steps:
+  - remove: {softmax: argmax, dropout: true}
+  - prune: {ratio: 0.4, importance: l1, round_to: 8}
+  - finetune:
+      epochs: 6
+      lr: 0.01
+      targets: distill
+      temperature: 2.0
+      val: {split: val, count: 8}
+      keep_best: true
+  - fuse_bn: {}
+  - export: {opset: 17, simplify: true, dynamic_batch: true}
+report:
+  latency: {iterations: 200, iterations_batched: 50, warmup: 20, batches: [1, 4], threads: 2}

@@ -1,0 +1,25 @@
+# The pruned CM3 of cm3_pruned_int8 in FP16 (weights and activations; float32 input/output kept),
+# for GPU targets such as the Drive PX2's, where FP16 is the fast path and removed MACs count too.
+# On this CPU ONNX Runtime runs FP16 slower than FP32 (the report says so).
+name: cm3_pruned_fp16
+model:
+  checkpoint: ../artifacts/checkpoints/cm3.safetensors
+  arrangement: CM3
+data:
+  root: null
+  eval_split: test
+steps:
+  - remove: {softmax: argmax, dropout: true}
+  - prune: {ratio: 0.4, importance: l1, round_to: 8}
+  - finetune:
+      epochs: 12
+      lr: 0.01
+      targets: distill
+      temperature: 2.0
+      val: {split: val, count: 8}
+      keep_best: true
+  - fuse_bn: {}
+  - export: {opset: 17, simplify: true, dynamic_batch: true}
+  - fp16: {keep_io_types: true}
+report:
+  latency: {iterations: 200, iterations_batched: 50, warmup: 20, batches: [1, 4], threads: 2}

@@ -1,0 +1,32 @@
+# CM3 with 40 % of its expansion, pyramid and projection channels pruned (conv MACs 3.82 → 2.28 G
+# at 483×769), distilled back towards the unpruned network on the train split, then fused,
+# exported and quantized exactly as cm3_int8 (the INT8 budget is measured against this pruned
+# network's own FP32 export; the report's reference is still the unpruned PyTorch CM3).
+name: cm3_pruned_int8
+model:
+  checkpoint: ../artifacts/checkpoints/cm3.safetensors
+  arrangement: CM3
+data:
+  root: null            # a Kamino root, or null for the built-in generated sample (said loudly)
+  eval_split: test
+steps:
+  - remove: {softmax: argmax, dropout: true}
+  - prune: {ratio: 0.4, importance: l1, round_to: 8}
+  - finetune:
+      epochs: 12
+      lr: 0.01
+      targets: distill
+      temperature: 2.0
+      frames: {split: train}
+      val: {split: val, count: 8}   # KL to the unpruned network per epoch; the closest epoch is kept
+      keep_best: true
+  - fuse_bn: {}
+  - export: {opset: 17, simplify: true, dynamic_batch: true}
+  - quantize:
+      calibration: {frames: 32, split: train, stratify: condition, method: percentile, percentile: 99.99, seed: 0}
+      per_channel: true
+      bias_correction: true
+      target: onnxruntime
+      accuracy: {max_miou_drop: 0.3, max_condition_drop: 0.6, min_pixel_agreement: 0.995, max_excluded: 20}
+report:
+  latency: {iterations: 500, iterations_batched: 100, warmup: 20, batches: [1, 4], threads: 2}

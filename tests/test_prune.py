@@ -1,0 +1,148 @@
+"""Structured pruning and the distillation fine-tune, at a tiny input, through the API and CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+from conftest import TINY_INPUT, write_recipe
+from onnx import numpy_helper
+
+from cmsnet_export.cli import main
+from cmsnet_export.finetune import agreement_with_teacher
+from cmsnet_export.models import build, layer_table
+from cmsnet_export.pipeline import build_context
+from cmsnet_export.recipe import load_recipe
+from cmsnet_export.steps import STEPS
+
+PRUNED = """  - remove: {softmax: argmax, dropout: true}
+  - prune: {ratio: 0.3, importance: bn_scale, protect: ['backbone.blocks.16*']}
+  - finetune: {steps: 2, batch_size: 2, crop: null, val: {split: val, count: 2}}
+  - fuse_bn: {}
+  - export: {opset: 17}
+"""
+
+
+class _Ctx:
+    """The two things ``prune`` reads of a context when it needs no frames."""
+
+    def __init__(self, model: object) -> None:
+        self.model, self.input_size, self.notes = model, TINY_INPUT, []
+
+
+@pytest.mark.parametrize("ratio", [0.25, 0.5])
+def test_prune_cuts_every_target_layer_by_the_ratio(ratio: float) -> None:
+    model = build("CM3", input_size=TINY_INPUT).eval()
+    before = {r.name: r for r in layer_table(model, TINY_INPUT)}
+    spec = STEPS["prune"]
+    result = spec.apply(spec.config(ratio=ratio), _Ctx(model))  # type: ignore[arg-type]
+    after = {r.name: r for r in layer_table(model, TINY_INPUT)}
+    channels = result.checks["channels"]
+    assert len(channels) == 16 + 3  # blocks 1–16 expansions, two GPP branches, projection
+    for name, width in channels.items():
+        kept = width["after"] / width["before"]
+        assert width["after"] % 8 == 0
+        assert 1 - ratio - 8 / width["before"] <= kept <= 1 - ratio + 1e-9, name
+        # a pruned 1×1 conv's MACs fall exactly with its kept outputs (its inputs are kept)
+        if name.startswith("backbone."):
+            assert after[name].macs / before[name].macs == pytest.approx(kept)
+            assert after[name].out_shape[0] == width["after"]
+    untouched = ["backbone.stem.0", "backbone.blocks.0.conv.1.0", "backbone.blocks.2.conv.2.0"]
+    for name in untouched:  # block outputs (residual-tied) and the stem keep their width
+        assert after[name].out_shape == before[name].out_shape
+    assert after["classifier"].out_shape[0] == 10
+    total_after = sum(r.macs for r in after.values())
+    assert result.checks["macs_after"] == total_after
+    assert total_after < (1 - ratio + 0.05) * sum(r.macs for r in before.values())
+
+
+def test_pruned_recipe_exports_with_the_reported_widths(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    recipe = write_recipe(tmp_path / "pruned.yaml", tiny_checkpoint, tiny_data, PRUNED)
+    main([str(recipe), "--out", str(tmp_path / "out")])
+    folder = tmp_path / "out" / "pruned"
+    report = json.loads((folder / "report.json").read_text())
+    prune = next(s for s in report["steps"] if s["name"] == "prune")["checks"]
+    # protect and the classifier: untouched
+    assert prune["channels"]["backbone.blocks.16.conv.0.0"] == {"before": 960, "after": 960}
+    assert prune["channels"]["backbone.blocks.15.conv.0.0"]["after"] == 672
+    classifier = next(r for r in prune["layers"] if r["name"] == "classifier")
+    assert classifier["out_channels_after"] == 10 and classifier["params_after"] < 2570
+    # the exported graph holds exactly the reported conv widths
+    graph = onnx.load(str(folder / "model.onnx")).graph
+    weights = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+    onnx_widths = sorted(weights[n.input[1]].shape[0] for n in graph.node if n.op_type == "Conv")
+    assert onnx_widths == sorted(r["out_channels_after"] for r in prune["layers"])
+    assert report["model"]["macs_artifact_onnx"] == prune["macs_after"]
+    session = ort.InferenceSession(str(folder / "model.onnx"), providers=["CPUExecutionProvider"])
+    labels = session.run(None, {"image": np.zeros((1, 3, *TINY_INPUT), np.float32)})[0]
+    assert labels.shape == (1, *TINY_INPUT)
+    tuned = next(s for s in report["steps"] if s["name"] == "finetune")["checks"]
+    assert tuned["steps"] == 2 and len(tuned["epoch_seconds"]) == 1 and len(tuned["val"]) == 2
+
+
+def test_distillation_brings_the_pruned_network_closer_to_its_teacher(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    steps = "  - prune: {ratio: 0.5}\n  - finetune: {steps: 16, lr: 0.05, val: null}\n"
+    recipe = write_recipe(
+        tmp_path / "d.yaml", tiny_checkpoint, tiny_data, steps + "  - export: {}\n"
+    )
+    ctx = build_context(load_recipe(recipe)[0], tmp_path)
+    val_images = ctx.load(ctx.data.split("val"))[1]  # held out: finetune reads train only
+    prune, finetune = load_recipe(recipe)[0].steps[:2]
+    STEPS["prune"].apply(prune.config, ctx)
+    before = agreement_with_teacher(ctx.model, ctx.reference, val_images)
+    STEPS["finetune"].apply(finetune.config, ctx)
+    after = agreement_with_teacher(ctx.model, ctx.reference, val_images)
+    assert after["kl"] < 0.8 * before["kl"]
+
+
+@pytest.mark.parametrize(
+    ("steps", "message"),
+    [
+        ("  - prune: {ratio: 1.0}\n  - export: {}\n", "steps.0.prune.ratio: Value error, must be"),
+        ("  - prune: {ratio: 0}\n  - export: {}\n", "steps.0.prune.ratio: Value error, must be"),
+        (
+            "  - prune: {ratio: {expansion: 0.3, head: 0.2}}\n  - export: {}\n",
+            "unknown group 'head'",
+        ),
+        (
+            "  - prune: {ratio: 0.3, protect: ['backbone.block.16*']}\n  - export: {}\n",
+            "prune.protect: 'backbone.block.16*' matches no layer",
+        ),
+        (
+            "  - export: {}\n  - prune: {ratio: 0.3}\n",
+            "steps.1: 'prune' works on the PyTorch model and must come before 'export'",
+        ),
+        (
+            "  - remove: {softmax: argmax}\n  - finetune: {}\n  - export: {}\n",
+            "steps.1: 'finetune' needs a lossy step before it",
+        ),
+        (
+            "  - prune: {ratio: 0.3}\n  - finetune: {epochs: 1, steps: 3}\n  - export: {}\n",
+            "give epochs or steps, not both",
+        ),
+    ],
+)
+def test_bad_pruning_options_fail_with_one_line(
+    tiny_checkpoint: Path,
+    tiny_data: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    steps: str,
+    message: str,
+) -> None:
+    recipe = write_recipe(tmp_path / "bad.yaml", tiny_checkpoint, tiny_data, steps)
+    with pytest.raises(SystemExit) as exc:
+        main([str(recipe), "--out", str(tmp_path / "out")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert f"error: {recipe}: " in err and message in err, err
+    assert "Traceback" not in err and sum(ln.startswith("error:") for ln in err.splitlines()) == 1
+    assert not (tmp_path / "out" / "bad").exists()
