@@ -36,7 +36,7 @@ if TYPE_CHECKING:  # the steps package imports this module: no import back at ru
 class FrameSelection(BaseModel):
     model_config = ConfigDict(extra="forbid")
     split: str = "train"
-    count: int | None = Field(None, ge=1, description="at most this many frames (default: all)")
+    count: int | None = Field(default=None, ge=1, description="at most this many (default: all)")
 
 
 class FinetuneOptions(BaseModel):
@@ -114,7 +114,7 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
     per_epoch = math.ceil(len(images) / config.batch_size)
     total = config.steps or (config.epochs or 1) * per_epoch
     optimizer = torch.optim.SGD(model.parameters(), lr=config.lr, momentum=0.9)
-    augment = AugmentConfig(crop=config.crop)
+    augment = AugmentConfig.model_validate({"crop": config.crop})
     threads = torch.get_num_threads()
     torch.set_num_threads(ctx.threads)
     history: list[dict[str, float]] = []

@@ -146,3 +146,47 @@ def test_bad_pruning_options_fail_with_one_line(
     assert f"error: {recipe}: " in err and message in err, err
     assert "Traceback" not in err and sum(ln.startswith("error:") for ln in err.splitlines()) == 1
     assert not (tmp_path / "out" / "bad").exists()
+
+
+def test_pruning_benchmark_runs_at_tiny_size(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    import os
+    import subprocess
+    import sys
+
+    recipe = write_recipe(tmp_path / "sweep.yaml", tiny_checkpoint, tiny_data, PRUNED)
+    plot = tmp_path / "sweep.png"
+    repo = Path(__file__).parents[1]
+    done = subprocess.run(
+        [
+            sys.executable,
+            str(repo / "benchmarks" / "pruning.py"),
+            str(recipe),
+            "--ratios",
+            "0.3,0.5",
+            "--importance",
+            "l1",
+            "--iterations",
+            "2",
+            "--threads",
+            "1",
+            "--plot",
+            str(plot),
+        ],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "CMSNET_QUIET": "1"},
+        check=True,
+    )
+    rows = [ln for ln in done.stdout.splitlines() if ln.startswith("| 0")]
+    assert [r.split(" | ")[:3] for r in rows] == [
+        ["| 0", "–", "–"],
+        ["| 0.3", "l1", "no"],
+        ["| 0.3", "l1", "yes"],
+        ["| 0.5", "l1", "no"],
+        ["| 0.5", "l1", "yes"],
+    ]
+    shares = [float(r.split(" | ")[4]) for r in rows]  # conv MACs % of the unpruned export
+    assert shares[0] == 100.0 and shares[1] == shares[2] and 100 > shares[1] > shares[3] > 0
+    assert plot.stat().st_size > 1000

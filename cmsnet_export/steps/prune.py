@@ -80,10 +80,10 @@ def target_groups(model: CMSNet) -> dict[str, list[nn.Conv2d]]:
     for index, block in enumerate(model.backbone.blocks):
         if index == 0 or not isinstance(block, InvertedResidual):
             continue  # block 0 has no expansion; a removed block is an Identity
-        expand, depthwise = block.conv[0][0], block.conv[1][0]
+        expand, depthwise, _ = (m for m in block.conv.modules() if isinstance(m, nn.Conv2d))
         groups[f"blocks.{index}"] = [expand, depthwise]
     groups["pyramid"] = [m for m in model.pyramid.branches.modules() if isinstance(m, nn.Conv2d)]
-    groups["projection"] = [model.projection[0]]
+    groups["projection"] = [m for m in model.projection.modules() if isinstance(m, nn.Conv2d)]
     return groups
 
 
@@ -150,7 +150,8 @@ def apply(config: PruneConfig, ctx: StepContext) -> StepResult:
     before = layer_table(model, ctx.input_size)
     names = {m: n for n, m in model.named_modules()}
     widths_before = {names[c]: c.out_channels for convs in groups.values() for c in convs}
-    example = torch.zeros(1, 3, *ctx.input_size)
+    # the dependency graph needs the structure only: tracing a full frame was ~10× slower
+    example = torch.zeros(1, 3, 64, 64)
     output = model.output
     model.output = "logits"  # argmax output has no gradient and is not traceable by the graph
     try:

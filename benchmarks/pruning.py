@@ -1,0 +1,151 @@
+"""Pruning sweep: ratio × importance, with and without the distillation fine-tune, in one run.
+
+    python benchmarks/pruning.py recipes/cm3_pruned_int8.yaml [--ratios 0.2,0.35,0.5]
+        [--importance l1,bn_scale,taylor] [--iterations 100] [--plot pruning.png] [--data ROOT]
+
+Every variant starts from the recipe's checkpoint and runs the recipe's own ``remove``, ``prune``
+(ratio and importance swept), ``finetune`` (its settings as written, or skipped for the
+"no distill" row) and ``fuse_bn`` + ``export`` steps, so a row is what the recipe would ship in
+FP32 at that point. Accuracy is against the unpruned PyTorch FP32 reference on the recipe's eval
+frames; latency is ONNX Runtime, all variants timed interleaved in one loop so machine drift hits
+them alike. Prints a Markdown table; ``--plot`` writes mIoU against latency.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from cmsnet_export.cli import quiet_onnxruntime
+from cmsnet_export.evaluate import evaluate
+from cmsnet_export.latency import time_interleaved
+from cmsnet_export.onnx_graph import conv_macs
+from cmsnet_export.pipeline import build_context
+from cmsnet_export.recipe import load_recipe
+from cmsnet_export.runtimes import OrtPredictor, TorchPredictor
+from cmsnet_export.steps import STEPS
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+    )
+    parser.add_argument("recipe", type=Path, help="a recipe with remove, prune and finetune steps")
+    parser.add_argument("--data", type=Path, default=None)
+    parser.add_argument("--ratios", default="0.2,0.35,0.5")
+    parser.add_argument("--importance", default="l1,bn_scale,taylor")
+    parser.add_argument("--iterations", type=int, default=100)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--plot", type=Path, default=None, help="PNG of mIoU against latency")
+    args = parser.parse_args()
+    quiet_onnxruntime()
+    recipe, _ = load_recipe(args.recipe)
+    if args.data is not None:
+        recipe.data.root = args.data.resolve()
+    steps = {s.name: s.config for s in recipe.steps}
+    missing = {"remove", "prune", "finetune", "fuse_bn", "export"} - set(steps)
+    if missing:
+        parser.error(f"{args.recipe} has no {', '.join(sorted(missing))} step")
+    work = Path(tempfile.mkdtemp(prefix="cmsnet-prune-bench-"))
+    base = build_context(recipe, work)
+    eval_frames, images, labels = base.load(base.eval_frames)
+
+    def export(ctx: Any, name: str) -> Path:
+        ctx = copy.copy(ctx)
+        ctx.model = copy.deepcopy(ctx.model)
+        ctx.workdir = work / name
+        ctx.workdir.mkdir()
+        STEPS["fuse_bn"].apply(steps["fuse_bn"], ctx)
+        STEPS["export"].apply(steps["export"], ctx)
+        assert ctx.onnx_path is not None
+        return ctx.onnx_path
+
+    unpruned = copy.copy(base)
+    unpruned.model = copy.deepcopy(base.reference)
+    STEPS["remove"].apply(steps["remove"], unpruned)
+    variants: dict[str, Path] = {"unpruned": export(unpruned, "unpruned")}
+    rows: dict[str, dict[str, Any]] = {
+        "unpruned": {"ratio": 0.0, "importance": "–", "distill": "–"}
+    }
+    for ratio in (float(r) for r in args.ratios.split(",")):
+        for importance in args.importance.split(","):
+            ctx = copy.copy(unpruned)
+            ctx.model, ctx.notes = copy.deepcopy(unpruned.model), []
+            config = steps["prune"].model_copy(update={"ratio": ratio, "importance": importance})
+            STEPS["prune"].apply(config, ctx)
+            for distill in (False, True):
+                name = f"{ratio:g} {importance}{' distill' if distill else ''}"
+                if distill:
+                    tuned = STEPS["finetune"].apply(steps["finetune"], ctx).checks
+                    rows[name] = {"minutes": tuned["wall_seconds"] / 60}
+                else:
+                    rows[name] = {}
+                rows[name] |= {"ratio": ratio, "importance": importance, "distill": distill}
+                variants[name] = export(ctx, name.replace(" ", "_"))
+    predictors: dict[str, Any] = {"reference": TorchPredictor(base.reference, threads=args.threads)}
+    predictors |= {n: OrtPredictor(p, threads=args.threads) for n, p in variants.items()}
+    results = evaluate(predictors, eval_frames, images, labels, base.class_names)
+    timed = time_interleaved(
+        {"reference": (predictors["reference"].raw, "pytorch")}
+        | {n: (predictors[n].raw, "onnxruntime") for n in variants},
+        {n: p.prepare(images[:1]) for n, p in predictors.items()},
+        batch=1,
+        iterations=args.iterations,
+        warmup=5,
+        threads=args.threads,
+    )
+    ref = results["reference"].overall
+    full_macs = conv_macs(variants["unpruned"])
+    print(
+        f"\n{recipe.model.arrangement or ''} on {base.data.source}, {len(eval_frames)} eval frames "
+        f"of split {recipe.data.eval_split}, {args.iterations} interleaved runs, "
+        f"{args.threads} threads\n"
+    )
+    print(
+        "| ratio | importance | distill | conv GMAC | MACs % | mIoU % | drop pp | pixel agreement % "
+        "| mean ms | speedup vs PyTorch | fine-tune min |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    points = []
+    for name, path in variants.items():
+        s, row, macs = results[name].overall, rows[name], conv_macs(path)
+        ms = timed[name]["mean_ms"]
+        distilled = {True: "yes", False: "no"}.get(row["distill"], "–")
+        minutes = f"{row['minutes']:.1f}" if "minutes" in row else "–"
+        print(
+            f"| {row['ratio']:g} | {row['importance']} | {distilled} | {macs / 1e9:.2f} | "
+            f"{100 * macs / full_macs:.1f} | {100 * (s.miou or 0):.2f} | "
+            f"{100 * ((ref.miou or 0) - (s.miou or 0)):.2f} | "
+            f"{100 * (results[name].agreement or 0):.2f} | {ms:.1f} | "
+            f"{timed['reference']['mean_ms'] / ms:.2f} | {minutes} |"
+        )
+        points.append((name, ms, 100 * (s.miou or 0)))
+    if args.plot is not None:
+        _plot(points, args.plot)
+        print(f"\nwrote {args.plot}")
+
+
+def _plot(points: list[tuple[str, float, float]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for name, ms, miou in points:
+        marker = "*" if name == "unpruned" else ("o" if "distill" in name else "x")
+        ax.scatter(ms, miou, marker=marker, s=60)
+        ax.annotate(name, (ms, miou), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.set_xlabel("ONNX Runtime FP32 latency, batch 1 (ms)")
+    ax.set_ylabel("eval mIoU (%)")
+    ax.set_title("pruning: accuracy against latency (o: distilled, x: not)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+if __name__ == "__main__":
+    main()
