@@ -20,9 +20,11 @@ def apply(config: FinetuneConfig, ctx: StepContext) -> StepResult:
     summary = f"fine-tuned {checks['steps']} steps on {checks['frames']} {checks['split']} frames"
     summary += f" ({checks['targets']}, {checks['cpu_seconds'] / 60:.1f} CPU min)"
     if len(checks["val"]) > 1:
-        first, last = checks["val"][0], checks["val"][-1]
+        first = checks["val"][0]
+        kept = next(r for r in checks["val"] if r["epoch"] == checks["kept_epoch"])
         summary += (
-            f"; val KL to the teacher {first['kl']:.4f} → {last['kl']:.4f}, label agreement "
-            f"{100 * first['agreement']:.2f} → {100 * last['agreement']:.2f} %"
+            f"; val KL to the teacher {first['kl']:.4f} → {kept['kl']:.4f}, label agreement "
+            f"{100 * first['agreement']:.2f} → {100 * kept['agreement']:.2f} % (epoch "
+            f"{kept['epoch']} kept)"
         )
     return StepResult(summary=summary, checks=checks)
