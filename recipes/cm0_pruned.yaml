@@ -1,6 +1,7 @@
 # CM0 (output stride 8) with 40 % of its expansion, pyramid and projection channels pruned: OS8's
-# finer labels at a lower cost (conv MACs 12.35 → about 7.4 G at 483×769), distilled back towards
-# the unpruned CM0 on the train split. FP32 artefact.
+# finer labels at a lower cost (the same ratio as cm3_pruned_int8; the report gives the MACs),
+# distilled back towards the unpruned CM0 on the train split. FP32 artefact. Fewer epochs than
+# the CM3 recipes: an OS8 training step costs about three times a CM3 one.
 name: cm0_pruned
 model:
   checkpoint: ../artifacts/checkpoints/cm0.safetensors
