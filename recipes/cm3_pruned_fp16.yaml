@@ -12,7 +12,7 @@ steps:
   - remove: {softmax: argmax, dropout: true}
   - prune: {ratio: 0.4, importance: l1, round_to: 8}
   - finetune:
-      epochs: 20
+      epochs: 12
       lr: 0.01
       targets: distill
       temperature: 2.0
