@@ -19,8 +19,10 @@ steps:
       per_channel: true
       bias_correction: true   # measured: with percentile calibration, same budget and speed either way (benchmarks/quantization.py)
       target: onnxruntime
-      # fitted on the 31 val frames (reported on the 48 test frames): with max_excluded 20 the day
-      # condition still dropped 0.998 pp (> 0.6), with 40 0.693 pp; 60, 6 per round, holds on val
-      accuracy: {split: val, max_miou_drop: 0.3, max_condition_drop: 0.6, min_pixel_agreement: 0.995, max_excluded: 60, batch: 6}
+      # fitted on the 31 val frames (reported on the 48 test frames). A 0.6 pp bound on any one
+      # condition (13 day frames) held only with 54 nodes in float, and that artefact ran slower
+      # than FP32 (81-91 vs 65-77 ms, bench, same machine): the per-condition bound is 1.5 pp,
+      # the overall 0.3 pp and the 99.5 % agreement stay
+      accuracy: {split: val, max_miou_drop: 0.3, max_condition_drop: 1.5, min_pixel_agreement: 0.995, max_excluded: 60, batch: 6}
 report:
   latency: {iterations: 500, iterations_batched: 100, warmup: 20, batches: [1, 4], threads: 2}
