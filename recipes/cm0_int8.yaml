@@ -18,8 +18,8 @@ steps:
       per_channel: true
       bias_correction: true   # x5.04 vs x4.86 without, measured before float nodes ran really float (README)
       target: onnxruntime
-      # fitted on the val split (reported on test); the grown sample's night/evening/rain frames
-      # needed 60 float nodes for CM3 (recipes/cm3_int8.yaml), so the same cap here, 6 per round
+      # fitted on the 31 val frames, reported on the 48 test frames: measured, it holds on both with
+      # 18 nodes in float (val worst condition off-road 0.32 pp, test night 0.15 pp; README)
       accuracy: {split: val, max_miou_drop: 0.3, max_condition_drop: 0.6, min_pixel_agreement: 0.995, max_excluded: 60, batch: 6}
 report:
   latency: {iterations: 500, iterations_batched: 50, warmup: 20, batches: [1, 4], threads: 2}
