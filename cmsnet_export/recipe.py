@@ -167,7 +167,8 @@ def load_recipe(path: str | Path) -> tuple[Recipe, str]:
     path = Path(path)
     raw = read_yaml(path)
     if not isinstance(raw, dict):
-        raw = validate(raw, Recipe, path)  # raises the right message for empty/non-mapping files
+        validate(raw, Recipe, path)  # raises the right message for empty/non-mapping files
+        raise RecipeError("a recipe is a YAML mapping", path)
     steps = _parse_steps(raw.get("steps"), path)
     recipe = validate({**raw, "steps": []}, Recipe, path).model_copy(update={"steps": steps})
     base = path.resolve().parent
@@ -188,7 +189,7 @@ def recipe_as_dict(recipe: Recipe) -> dict[str, Any]:
 def json_schema() -> dict[str, Any]:
     """A JSON Schema of recipes for editors (steps as a union of one-key objects)."""
     items = [
-        create_model(
+        create_model(  # type: ignore[call-overload]  # the stubs cannot type **{step: field}
             f"{name}_step", __config__=ConfigDict(extra="forbid"), **{name: (spec.config, ...)}
         )
         for name, spec in STEPS.items()

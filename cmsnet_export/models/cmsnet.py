@@ -14,7 +14,12 @@ from torch import nn
 
 from ..errors import CmsnetError
 from .heads import ASPP, GPP, SPP, Pyramid, Shortcut, conv_bn_relu, resize
-from .mobilenetv2 import Dilation, Padding
+from .mobilenetv2 import Dilation, MobileNetV2Backbone, Padding
+from .resnet import ResNet50Backbone
+from .vgg import VGG16Backbone
+
+#: Every backbone gives the head two feature maps and says how wide they are.
+Backbone = MobileNetV2Backbone | ResNet50Backbone | VGG16Backbone
 
 PyramidName = Literal["gpp", "spp", "aspp"]
 BackboneName = Literal["mobilenetv2", "resnet50", "vgg16"]
@@ -104,17 +109,11 @@ def arrangement(name: str, **overrides: object) -> ArrangementConfig:
         raise CmsnetError(f"arrangement {name}: {exc}") from None
 
 
-def build_backbone(config: ArrangementConfig) -> nn.Module:
+def build_backbone(config: ArrangementConfig) -> Backbone:
     if config.backbone == "mobilenetv2":
-        from .mobilenetv2 import MobileNetV2Backbone
-
         return MobileNetV2Backbone(config.output_stride, config.padding, config.dilation)
     if config.backbone == "resnet50":
-        from .resnet import ResNet50Backbone
-
         return ResNet50Backbone(config.output_stride)
-    from .vgg import VGG16Backbone
-
     return VGG16Backbone(config.output_stride)
 
 
@@ -137,7 +136,7 @@ class CMSNet(nn.Module):
     def __init__(self, config: ArrangementConfig) -> None:
         super().__init__()
         self.config = config
-        self.backbone = build_backbone(config)
+        self.backbone: Backbone = build_backbone(config)
         self.pyramid = build_pyramid(
             config.pyramid, self.backbone.out_channels, config.output_stride
         )

@@ -32,9 +32,11 @@ def count_params(model: nn.Module) -> int:
 def count_params_keras(model: nn.Module) -> int:
     """PyTorch parameters plus BatchNorm moving mean and variance."""
     stats = sum(
-        m.running_mean.numel() + m.running_var.numel()
+        buffer.numel()
         for m in model.modules()
-        if isinstance(m, nn.BatchNorm2d) and m.running_mean is not None
+        if isinstance(m, nn.BatchNorm2d)
+        for buffer in (m.running_mean, m.running_var)
+        if buffer is not None
     )
     return count_params(model) + stats
 

@@ -6,6 +6,8 @@ is what makes the thesis's parameter counts come out).
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -123,7 +125,7 @@ class ASPP(Pyramid):
         for i, rate in enumerate(aspp_rates(output_stride), start=1):
             name = f"rate{i}"
             if name in self.branches:
-                conv = self.branches[name][0]
+                conv = cast(nn.Conv2d, cast(nn.Sequential, self.branches[name])[0])
                 conv.dilation = (rate, rate)
                 conv.padding = (rate, rate)
 

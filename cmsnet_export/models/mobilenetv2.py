@@ -13,7 +13,7 @@ checkpoints this package trained before those modes existed use ``"symmetric"``/
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, cast
 
 import torch
 from torch import nn
@@ -216,7 +216,7 @@ def set_output_stride(backbone: MobileNetV2Backbone, output_stride: int) -> None
         if not isinstance(block, InvertedResidual):  # a block removed by a recipe
             continue
         for layer in block.conv:
-            old = layer[0]
+            old = cast(nn.Conv2d, cast(nn.Sequential, layer)[0])
             if old.groups > 1:
                 new = depthwise_conv(
                     old.in_channels,
@@ -226,4 +226,4 @@ def set_output_stride(backbone: MobileNetV2Backbone, output_stride: int) -> None
                     bias=old.bias is not None,
                 )
                 new.load_state_dict(old.state_dict())
-                layer[0] = new
+                cast(nn.Sequential, layer)[0] = new

@@ -24,6 +24,7 @@ from ..artefact_metadata import (
     set_metadata,
 )
 from ..errors import RecipeError
+from ..models.cmsnet import CMSNet
 from ..onnx_graph import io_description, op_counts
 from .base import StepConfig, StepContext, StepResult
 
@@ -63,7 +64,7 @@ def _set_output_shape(graph: onnx.ModelProto, shape: list[int], dynamic_batch: b
 
 
 def _metadata(
-    model: nn.Module, config: ExportConfig, ctx: StepContext, output: str, graph: onnx.ModelProto
+    model: CMSNet, config: ExportConfig, ctx: StepContext, output: str, graph: onnx.ModelProto
 ) -> ArtefactMetadata:
     """What the graph itself cannot say: normalisation, class meanings, output kind and stride."""
     arrangement = model.config

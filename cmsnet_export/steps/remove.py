@@ -7,13 +7,14 @@ argmax of logits), final upsample → low-res (the target resizes). Lossy: dropp
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, cast
 
 import torch
 from pydantic import Field
 from torch import nn
 
 from ..errors import RecipeError
+from ..models.cmsnet import CMSNet
 from ..models.mobilenetv2 import InvertedResidual
 from .base import StepConfig, StepContext, StepResult
 
@@ -36,7 +37,7 @@ class RemoveConfig(StepConfig):
         return bool(self.residual_blocks or self.pyramid_branches)
 
 
-def _drop_residual_blocks(model: nn.Module, indices: list[int]) -> list[str]:
+def _drop_residual_blocks(model: CMSNet, indices: list[int]) -> list[str]:
     blocks = getattr(model.backbone, "blocks", None)
     if blocks is None:
         raise RecipeError("residual_blocks: only the MobileNetV2 backbone has numbered blocks")
@@ -55,7 +56,7 @@ def _drop_residual_blocks(model: nn.Module, indices: list[int]) -> list[str]:
     return done
 
 
-def _drop_pyramid_branches(model: nn.Module, names: list[str]) -> list[str]:
+def _drop_pyramid_branches(model: CMSNet, names: list[str]) -> list[str]:
     branches = model.pyramid.branches
     unknown = [n for n in names if n not in branches]
     if unknown:
@@ -64,7 +65,7 @@ def _drop_pyramid_branches(model: nn.Module, names: list[str]) -> list[str]:
         )
     if len(set(names)) >= len(branches):
         raise RecipeError("pyramid_branches: at least one branch must remain")
-    keep = []  # input channels of the projection that survive, in concatenation order
+    keep: list[int] = []  # input channels of the projection that survive, in concatenation order
     offset = 0
     for name, branch in branches.items():
         width = [m for m in branch.modules() if isinstance(m, nn.Conv2d)][-1].out_channels
@@ -73,11 +74,11 @@ def _drop_pyramid_branches(model: nn.Module, names: list[str]) -> list[str]:
         offset += width
     for name in names:
         del branches[name]
-    old: nn.Conv2d = model.projection[0]
+    old = cast(nn.Conv2d, model.projection[0])
     new = nn.Conv2d(len(keep), old.out_channels, 1, bias=old.bias is not None)
     with torch.no_grad():
         new.weight.copy_(old.weight[:, keep])
-        if old.bias is not None:
+        if old.bias is not None and new.bias is not None:
             new.bias.copy_(old.bias)
     model.projection[0] = new
     return [f"branch {n}" for n in names]
