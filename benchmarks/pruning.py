@@ -14,19 +14,14 @@ them alike. Prints a Markdown table; ``--plot`` writes mIoU against latency.
 from __future__ import annotations
 
 import argparse
-import copy
-import tempfile
 from pathlib import Path
 from typing import Any
 
-from cmsnet_export.cli import quiet_onnxruntime
-from cmsnet_export.evaluate import evaluate
-from cmsnet_export.latency import time_interleaved
+from cmsnet_export.evaluate import Evaluation
+from cmsnet_export.log_setup import quiet_onnxruntime
 from cmsnet_export.onnx_graph import conv_macs
-from cmsnet_export.pipeline import build_context
-from cmsnet_export.recipe import load_recipe
-from cmsnet_export.runtimes import OrtPredictor, TorchPredictor
 from cmsnet_export.steps import STEPS
+from cmsnet_export.variants import RecipeVariants
 
 
 def main() -> None:
@@ -42,68 +37,61 @@ def main() -> None:
     parser.add_argument("--plot", type=Path, default=None, help="PNG of mIoU against latency")
     args = parser.parse_args()
     quiet_onnxruntime()
-    recipe, _ = load_recipe(args.recipe)
-    if args.data is not None:
-        recipe.data.root = args.data.resolve()
-    steps = {s.name: s.config for s in recipe.steps}
-    missing = {"remove", "prune", "finetune", "fuse_bn", "export"} - set(steps)
+    v = RecipeVariants.load(args.recipe, args.data, "cmsnet-prune-bench-")
+    missing = {"remove", "prune", "finetune", "fuse_bn", "export"} - set(v.steps)
     if missing:
         parser.error(f"{args.recipe} has no {', '.join(sorted(missing))} step")
-    work = Path(tempfile.mkdtemp(prefix="cmsnet-prune-bench-"))
-    base = build_context(recipe, work)
-    eval_frames, images, labels = base.load(base.eval_frames)
+    variants, rows = _build(
+        v, [float(r) for r in args.ratios.split(",")], args.importance.split(",")
+    )
+    results, timed = v.measure(variants, args.iterations, args.threads)
+    print(
+        f"\n{v.recipe.model.arrangement or ''} on {v.base.data.source}, {len(v.frames)} eval frames "
+        f"of split {v.recipe.data.eval_split}, {args.iterations} interleaved runs, "
+        f"{args.threads} threads\n"
+    )
+    points = _print_table(variants, rows, results, timed)
+    if args.plot is not None:
+        _plot(points, args.plot)
+        print(f"\nwrote {args.plot}")
 
-    def export(ctx: Any, name: str) -> Path:
-        ctx = copy.copy(ctx)
-        ctx.model = copy.deepcopy(ctx.model)
-        ctx.workdir = work / name
-        ctx.workdir.mkdir()
-        STEPS["fuse_bn"].apply(steps["fuse_bn"], ctx)
-        STEPS["export"].apply(steps["export"], ctx)
-        assert ctx.onnx_path is not None
-        return ctx.onnx_path
 
-    unpruned = copy.copy(base)
-    unpruned.model = copy.deepcopy(base.reference)
-    STEPS["remove"].apply(steps["remove"], unpruned)
-    variants: dict[str, Path] = {"unpruned": export(unpruned, "unpruned")}
+def _build(
+    v: RecipeVariants, ratios: list[float], importances: list[str]
+) -> tuple[dict[str, Path], dict[str, dict[str, Any]]]:
+    """The unpruned export and each ratio × importance, un-tuned and distilled: ONNX and facts."""
+    unpruned = v.fork(v.base, model=v.base.reference)
+    STEPS["remove"].apply(v.steps["remove"], unpruned)
+    variants: dict[str, Path] = {"unpruned": v.export_fp32(unpruned, "unpruned")}
     rows: dict[str, dict[str, Any]] = {
         "unpruned": {"ratio": 0.0, "importance": "–", "distill": "–"}
     }
-    for ratio in (float(r) for r in args.ratios.split(",")):
-        for importance in args.importance.split(","):
-            ctx = copy.copy(unpruned)
-            ctx.model, ctx.notes = copy.deepcopy(unpruned.model), []
-            config = steps["prune"].model_copy(update={"ratio": ratio, "importance": importance})
+    for ratio in ratios:
+        for importance in importances:
+            ctx = v.fork(unpruned)
+            config = v.steps["prune"].model_copy(update={"ratio": ratio, "importance": importance})
             STEPS["prune"].apply(config, ctx)
             for distill in (False, True):
                 name = f"{ratio:g} {importance}{' distill' if distill else ''}"
                 if distill:
-                    tuned = STEPS["finetune"].apply(steps["finetune"], ctx).checks
+                    tuned = STEPS["finetune"].apply(v.steps["finetune"], ctx).checks
                     rows[name] = {"minutes": tuned["wall_seconds"] / 60}
                 else:
                     rows[name] = {}
                 rows[name] |= {"ratio": ratio, "importance": importance, "distill": distill}
-                variants[name] = export(ctx, name.replace(" ", "_"))
-    predictors: dict[str, Any] = {"reference": TorchPredictor(base.reference, threads=args.threads)}
-    predictors |= {n: OrtPredictor(p, threads=args.threads) for n, p in variants.items()}
-    results = evaluate(predictors, eval_frames, images, labels, base.class_names)
-    timed = time_interleaved(
-        {"reference": (predictors["reference"].raw, "pytorch")}
-        | {n: (predictors[n].raw, "onnxruntime") for n in variants},
-        {n: p.prepare(images[:1]) for n, p in predictors.items()},
-        batch=1,
-        iterations=args.iterations,
-        warmup=5,
-        threads=args.threads,
-    )
+                variants[name] = v.export_fp32(ctx, name.replace(" ", "_"))
+    return variants, rows
+
+
+def _print_table(
+    variants: dict[str, Path],
+    rows: dict[str, dict[str, Any]],
+    results: dict[str, Evaluation],
+    timed: dict[str, dict[str, Any]],
+) -> list[tuple[str, float, float]]:
+    """The Markdown table; returns (name, mean ms, mIoU %) per variant for the plot."""
     ref = results["reference"].overall
     full_macs = conv_macs(variants["unpruned"])
-    print(
-        f"\n{recipe.model.arrangement or ''} on {base.data.source}, {len(eval_frames)} eval frames "
-        f"of split {recipe.data.eval_split}, {args.iterations} interleaved runs, "
-        f"{args.threads} threads\n"
-    )
     print(
         "| ratio | importance | distill | conv GMAC | MACs % | mIoU % | drop pp | pixel agreement % "
         "| mean ms | speedup vs PyTorch | fine-tune min |"
@@ -123,9 +111,7 @@ def main() -> None:
             f"{timed['reference']['mean_ms'] / ms:.2f} | {minutes} |"
         )
         points.append((name, ms, 100 * (s.miou or 0)))
-    if args.plot is not None:
-        _plot(points, args.plot)
-        print(f"\nwrote {args.plot}")
+    return points
 
 
 def _plot(points: list[tuple[str, float, float]], path: Path) -> None:

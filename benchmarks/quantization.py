@@ -16,21 +16,17 @@ table (the README's comes from here).
 from __future__ import annotations
 
 import argparse
-import copy
-import tempfile
 from pathlib import Path
+from typing import Any
 
 from onnxruntime.quantization import QuantFormat, quantize_static
 
-from cmsnet_export.cli import quiet_onnxruntime
 from cmsnet_export.errors import RecipeError
-from cmsnet_export.evaluate import evaluate
-from cmsnet_export.latency import time_interleaved
-from cmsnet_export.pipeline import build_context
-from cmsnet_export.recipe import load_recipe
-from cmsnet_export.runtimes import OrtPredictor, TorchPredictor
+from cmsnet_export.evaluate import Evaluation
+from cmsnet_export.log_setup import quiet_onnxruntime
 from cmsnet_export.steps import STEPS
 from cmsnet_export.steps.calibration import FrameReader, select_calibration_frames
+from cmsnet_export.variants import RecipeVariants
 
 
 def main() -> None:
@@ -43,25 +39,14 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     quiet_onnxruntime()
-    recipe, _ = load_recipe(args.recipe)
-    if args.data is not None:
-        recipe.data.root = args.data.resolve()
-    steps = {s.name: s.config for s in recipe.steps}
+    v = RecipeVariants.load(args.recipe, args.data, "cmsnet-bench-")
+    base, steps, work = v.base, v.steps, v.work
     quant_cfg = steps["quantize"]
-    work = Path(tempfile.mkdtemp(prefix="cmsnet-bench-"))
-    base = build_context(recipe, work)
-    eval_frames, images, labels = base.load(base.eval_frames)
 
     def export(name: str, remove_cfg: object) -> Path:
-        ctx = copy.copy(base)
-        ctx.model = copy.deepcopy(base.reference)
-        ctx.workdir = work / name
-        ctx.workdir.mkdir()
+        ctx = v.fork(base, model=base.reference)
         STEPS["remove"].apply(remove_cfg, ctx)
-        STEPS["fuse_bn"].apply(steps["fuse_bn"], ctx)
-        STEPS["export"].apply(steps["export"], ctx)
-        assert ctx.onnx_path is not None
-        return ctx.onnx_path
+        return v.export_fp32(ctx, name)
 
     naive_fp32 = export("naive", STEPS["remove"].config(softmax="keep", dropout=True))
     fp32 = export("exact", steps["remove"])
@@ -81,11 +66,8 @@ def main() -> None:
     failed: dict[str, str] = {}  # variant → why its accuracy budget could not be met
 
     def ours(name: str, **change: object) -> Path | None:
-        ctx = copy.copy(base)
-        ctx.workdir = work / name.replace(" ", "_")
-        ctx.workdir.mkdir()
+        ctx = v.fork(base, name.replace(" ", "_"))
         ctx.onnx_path = ctx.float_onnx_path = fp32
-        ctx.notes = []
         try:
             STEPS["quantize"].apply(quant_cfg.model_copy(update=change), ctx)
         except RecipeError as exc:
@@ -105,25 +87,19 @@ def main() -> None:
         toggled: ours(toggled, bias_correction=not quant_cfg.bias_correction),
     }
     variants = {name: path for name, path in built.items() if path is not None}
-    predictors = {"reference": TorchPredictor(base.reference, threads=args.threads)}
-    predictors |= {
-        name: OrtPredictor(path, threads=args.threads) for name, path in variants.items()
-    }
-    results = evaluate(predictors, eval_frames, images, labels, base.class_names)
-    timed = time_interleaved(
-        {"reference": (predictors["reference"].raw, "pytorch")}
-        | {n: (predictors[n].raw, "onnxruntime") for n in variants},
-        {n: p.prepare(images[:1]) for n, p in predictors.items()},  # type: ignore[attr-defined]
-        batch=1,
-        iterations=args.iterations,
-        warmup=5,
-        threads=args.threads,
-    )
-    ref = results["reference"].overall
+    results, timed = v.measure(variants, args.iterations, args.threads)
     print(
-        f"\n{recipe.model.arrangement or ''} on {base.data.source}, {len(eval_frames)} eval frames, "
+        f"\n{v.recipe.model.arrangement or ''} on {base.data.source}, {len(v.frames)} eval frames, "
         f"{len(calib)} calibration frames, {args.iterations} interleaved runs, {args.threads} threads\n"
     )
+    _print_table(results, timed, failed)
+
+
+def _print_table(
+    results: dict[str, Evaluation], timed: dict[str, dict[str, Any]], failed: dict[str, str]
+) -> None:
+    """The Markdown table: accuracy against the PyTorch reference, and interleaved latency."""
+    ref = results["reference"].overall
     print(
         "| variant | mIoU % | drop pp | headline drop pp | worst condition drop pp | pixel agreement % | mean ms | speedup vs PyTorch |"
     )

@@ -1,0 +1,104 @@
+"""Variants of one recipe, built side by side from one loaded context and measured together.
+
+The benchmarks compare several ways of making one artefact (pruning ratios and importances,
+quantizer settings, a naive export). Each variant forks the recipe's context, so it shares the
+loaded frames but owns its model copy, its folder and its notes, runs some of the recipe's own
+steps, and ends as an ONNX file. All of them are then scored on the same eval frames and timed
+interleaved against the PyTorch reference, so the difference between two rows is the variants'
+and not the machine's drift.
+"""
+
+from __future__ import annotations
+
+import copy
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .data.kamino import Frame
+from .evaluate import Evaluation, evaluate
+from .latency import time_interleaved
+from .models.cmsnet import CMSNet
+from .pipeline import build_context
+from .recipe import Recipe, load_recipe
+from .runtimes import OrtPredictor, TorchPredictor
+from .steps import STEPS, StepContext
+from .steps.base import StepConfig
+
+
+@dataclass
+class RecipeVariants:
+    """A recipe loaded once: its steps' configs by name, the base context, its eval frames."""
+
+    recipe: Recipe
+    steps: dict[str, StepConfig]
+    base: StepContext
+    work: Path
+    frames: list[Frame]
+    images: np.ndarray
+    labels: np.ndarray
+
+    @classmethod
+    def load(cls, path: Path, data: Path | None, prefix: str) -> RecipeVariants:
+        """``path``'s recipe (``data`` in place of its Kamino root) in a new scratch folder."""
+        recipe, _ = load_recipe(path)
+        if data is not None:
+            recipe.data.root = data.resolve()
+        work = Path(tempfile.mkdtemp(prefix=prefix))
+        base = build_context(recipe, work)
+        frames, images, labels = base.load(base.eval_frames)
+        steps = {s.name: s.config for s in recipe.steps}
+        return cls(recipe, steps, base, work, frames, images, labels)
+
+    def fork(
+        self, source: StepContext, name: str | None = None, model: CMSNet | None = None
+    ) -> StepContext:
+        """A context of its own: ``source``'s state with a copy of ``model`` (default: its model).
+
+        With a ``name`` it also gets its own folder, ``work/name``, for the files its steps write.
+        """
+        ctx = copy.copy(source)
+        ctx.model = copy.deepcopy(source.model if model is None else model)
+        ctx.notes, ctx.extra_files = [], {}
+        if name is not None:
+            ctx.workdir = self.work / name
+            ctx.workdir.mkdir()
+        return ctx
+
+    def export_fp32(self, source: StepContext, name: str) -> Path:
+        """The recipe's ``fuse_bn`` and ``export`` on a fork of ``source``: its FP32 ONNX file.
+
+        A fork, because BN fusion changes the model in place and ``source`` may go on to more
+        steps (a fine-tune after the un-tuned variant was exported).
+        """
+        ctx = self.fork(source, name)
+        STEPS["fuse_bn"].apply(self.steps["fuse_bn"], ctx)
+        STEPS["export"].apply(self.steps["export"], ctx)
+        assert ctx.onnx_path is not None
+        return ctx.onnx_path
+
+    def measure(
+        self, variants: dict[str, Path], iterations: int, threads: int
+    ) -> tuple[dict[str, Evaluation], dict[str, dict[str, Any]]]:
+        """Each variant and the reference ("reference") on the eval frames, and timed at batch 1.
+
+        Timing is interleaved in one loop (:func:`time_interleaved`), so drift hits all alike.
+        """
+        predictors: dict[str, Any] = {
+            "reference": TorchPredictor(self.base.reference, threads=threads)
+        }
+        predictors |= {name: OrtPredictor(path, threads=threads) for name, path in variants.items()}
+        results = evaluate(predictors, self.frames, self.images, self.labels, self.base.class_names)
+        timed = time_interleaved(
+            {"reference": (predictors["reference"].raw, "pytorch")}
+            | {name: (predictors[name].raw, "onnxruntime") for name in variants},
+            {name: p.prepare(self.images[:1]) for name, p in predictors.items()},
+            batch=1,
+            iterations=iterations,
+            warmup=5,
+            threads=threads,
+        )
+        return results, timed
