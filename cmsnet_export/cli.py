@@ -237,12 +237,13 @@ def compare(
     from rich import box
 
     from .report.compare import compare as run_compare
-    from .report.compare import render_markdown
-    from .report.html import compare_table_rows, render_compare_html
+    from .report.format import compare_table_rows
+    from .report.html import render_compare_html
+    from .report.markdown import render_compare_markdown
 
     result = run_compare(reports, min_fps, max_miou_drop, sort, allow_mixed)
     if md is not None:
-        md.write_text(render_markdown(result), encoding="utf-8")
+        md.write_text(render_compare_markdown(result), encoding="utf-8")
     if html is not None:
         html.write_text(
             render_compare_html(result["rows"], result["decision"], notes=result["notes"]),

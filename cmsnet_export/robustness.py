@@ -29,9 +29,16 @@ from typing import Any
 import numpy as np
 
 from .artefact_metadata import ArtefactMetadata
+from .bench import sha256
+from .checkpoint import load_checkpoint
 from .data.kamino import load_frames, spread
 from .data.sample import resolve_data
 from .errors import CmsnetError
+from .evaluate import evaluate
+from .report.format import pct
+from .report.html import render_robustness_html
+from .report.plots import png_bytes, robustness_curves
+from .runtimes import OrtPredictor, Predictor, TorchPredictor
 
 #: Fog airlight (RGB): a slightly blue grey-white, as real fog looks on camera.
 AIRLIGHT = np.array([225.0, 228.0, 232.0], dtype=np.float32)
@@ -67,6 +74,15 @@ IMPAIRMENTS: dict[str, tuple[Callable[..., np.ndarray], float, str]] = {
     "fog": (fog, 100.0, "fog density (%)"),
     "noise": (noise, 100.0 * NOISE_MAX_STD, "noise std (% of the 0–255 range)"),
 }
+#: How each impairment is made, in words, for the report (robustness.json and .html).
+METHOD = {
+    "fog": (
+        f"every frame fogged with density = level: I = J·t + A·(1−t), A = "
+        f"{AIRLIGHT.astype(int).tolist()}, t = exp(−{FOG_BETA:g}·level·d), depth proxy d "
+        f"from 1 (top row) to {FOG_NEAR_DEPTH:g} (bottom row)"
+    ),
+    "noise": f"additive Gaussian noise, std = {100 * NOISE_MAX_STD:.0f} % × level of 0–255, clipped",
+}
 
 
 def robustness(
@@ -88,11 +104,6 @@ def robustness(
     Writes ``robustness.json``, ``robustness.html`` (self-contained) and ``robustness.png`` to
     ``out_dir`` when given. Level 0 is the clean frames, evaluated once and shared by the curves.
     """
-    from .bench import sha256
-    from .checkpoint import load_checkpoint
-    from .evaluate import evaluate
-    from .runtimes import OrtPredictor, Predictor, TorchPredictor
-
     artifact_onnx, reference_checkpoint = Path(artifact_onnx), Path(reference_checkpoint)
     if not artifact_onnx.is_file():
         raise CmsnetError("ONNX file not found", artifact_onnx)
@@ -104,19 +115,14 @@ def robustness(
         raise CmsnetError(f"levels must lie in 0–1, got {list(levels)}")
     checkpoint = load_checkpoint(reference_checkpoint)
     size = (int(checkpoint.config.input_size[0]), int(checkpoint.config.input_size[1]))
-    reference = TorchPredictor(checkpoint.model, threads=threads)
-    artifact = OrtPredictor(artifact_onnx, threads=threads, metadata=metadata)
-    shape = artifact.session.get_inputs()[0].shape
-    dims = shape[1:3] if artifact.uint8_input else shape[2:4]
-    if all(isinstance(d, int) for d in dims) and tuple(dims) != size:
-        raise CmsnetError(
-            f"the artefact takes {dims[0]}×{dims[1]} frames but the checkpoint "
-            f"{reference_checkpoint} was built for {size[0]}×{size[1]}; is it the right reference?",
-            artifact_onnx,
-        )
+    predictors: dict[str, Predictor] = {
+        "reference": TorchPredictor(checkpoint.model, threads=threads),
+        "artifact": _artifact_predictor(
+            artifact_onnx, reference_checkpoint, size, threads, metadata
+        ),
+    }
     data = resolve_data(data_root)
     kept, images, labels = load_frames(spread(data.split(split), frames), size, warn=log)
-    predictors: dict[str, Predictor] = {"reference": reference, "artifact": artifact}
 
     def score(impaired: np.ndarray, what: str) -> dict[str, Any]:
         res = evaluate(predictors, kept, impaired, labels, checkpoint.class_names, description=what)
@@ -128,6 +134,52 @@ def robustness(
             "agreement": res["artifact"].agreement,
         }
 
+    report: dict[str, Any] = {
+        "artifact": str(artifact_onnx),
+        "artifact_sha256": sha256(artifact_onnx),
+        "reference": str(reference_checkpoint),
+        "data": data.source,
+        "split": split,
+        "frames": [f.rel for f in kept],
+        "input_size": list(size),
+        "seed": seed,
+        "method": dict(METHOD),
+        "curves": _curves(score, images, levels, impairments, seed, log),
+    }
+    if out_dir is not None:
+        write_outputs(report, Path(out_dir))
+    return report
+
+
+def _artifact_predictor(
+    artifact_onnx: Path,
+    reference_checkpoint: Path,
+    size: tuple[int, int],
+    threads: int,
+    metadata: ArtefactMetadata | None,
+) -> OrtPredictor:
+    """The artefact's session, refused when its input size is not the reference's."""
+    artifact = OrtPredictor(artifact_onnx, threads=threads, metadata=metadata)
+    shape = artifact.session.get_inputs()[0].shape
+    dims = shape[1:3] if artifact.uint8_input else shape[2:4]
+    if all(isinstance(d, int) for d in dims) and tuple(dims) != size:
+        raise CmsnetError(
+            f"the artefact takes {dims[0]}×{dims[1]} frames but the checkpoint "
+            f"{reference_checkpoint} was built for {size[0]}×{size[1]}; is it the right reference?",
+            artifact_onnx,
+        )
+    return artifact
+
+
+def _curves(
+    score: Callable[[np.ndarray, str], dict[str, Any]],
+    images: np.ndarray,
+    levels: Sequence[float],
+    impairments: Sequence[str],
+    seed: int,
+    log: Callable[[str], None],
+) -> dict[str, list[dict[str, Any]]]:
+    """Each impairment's scores at each level (the clean frames scored once for all curves)."""
     clean = score(images, "clean frames") if levels[0] == 0 else None
     curves: dict[str, list[dict[str, Any]]] = {}
     for name in impairments:
@@ -149,85 +201,14 @@ def robustness(
             )
             log(
                 f"{name} at {max_pct * level:.1f} %: reference mIoU "
-                f"{_pct(result['reference_miou'])} %, artefact {_pct(result['artifact_miou'])} %"
+                f"{pct(result['reference_miou'])} %, artefact {pct(result['artifact_miou'])} %"
             )
         curves[name] = rows
-    report: dict[str, Any] = {
-        "artifact": str(artifact_onnx),
-        "artifact_sha256": sha256(artifact_onnx),
-        "reference": str(reference_checkpoint),
-        "data": data.source,
-        "split": split,
-        "frames": [f.rel for f in kept],
-        "input_size": list(size),
-        "seed": seed,
-        "method": {
-            "fog": (
-                f"every frame fogged with density = level: I = J·t + A·(1−t), A = "
-                f"{AIRLIGHT.astype(int).tolist()}, t = exp(−{FOG_BETA:g}·level·d), depth proxy d "
-                f"from 1 (top row) to {FOG_NEAR_DEPTH:g} (bottom row)"
-            ),
-            "noise": f"additive Gaussian noise, std = {100 * NOISE_MAX_STD:.0f} % × level of 0–255, clipped",
-        },
-        "curves": curves,
-    }
-    if out_dir is not None:
-        write_outputs(report, Path(out_dir))
-    return report
-
-
-def _pct(x: float | None) -> str:
-    return "–" if x is None else f"{100 * x:.2f}"
-
-
-def render_html(report: dict[str, Any]) -> str:
-    """robustness.html: the curves as inline SVG, the method, and a table per impairment."""
-    from .report.html import esc, figure_html, page, table_html
-    from .report.plots import robustness_curves
-
-    title = f"Robustness — {Path(report['artifact']).name} vs {Path(report['reference']).name}"
-    parts = [
-        f"<h1>{esc(title)}</h1>",
-        f'<p class="muted">{len(report["frames"])} frames of {esc(report["data"])} '
-        f"({esc(report['split'])} split) at {report['input_size'][0]}×{report['input_size'][1]}.</p>",
-        figure_html(
-            robustness_curves(report["curves"]),
-            "mIoU of the PyTorch reference and the artefact against impairment severity.",
-            "robustness",
-        ),
-    ]
-    for name, rows in report["curves"].items():
-        parts.append(
-            f"<h2>{esc(name)}</h2><p class='muted'>{esc(report['method'].get(name, ''))}</p>"
-        )
-        parts.append(
-            table_html(
-                [
-                    rows[0]["severity_label"] if rows else "severity",
-                    "reference mIoU %",
-                    "artefact mIoU %",
-                    "drop pp",
-                    "pixel agreement %",
-                ],
-                [
-                    [
-                        f"{r['severity_pct']:.1f}",
-                        _pct(r["reference_miou"]),
-                        _pct(r["artifact_miou"]),
-                        "–" if r["drop_pp"] is None else f"{r['drop_pp']:.2f}",
-                        _pct(r["agreement"]),
-                    ]
-                    for r in rows
-                ],
-            )
-        )
-    return page(title, "".join(parts))
+    return curves
 
 
 def write_outputs(report: dict[str, Any], out_dir: Path) -> dict[str, Path]:
     """robustness.json, robustness.html and robustness.png in ``out_dir``."""
-    from .report.plots import png_bytes, robustness_curves
-
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {
         "json": out_dir / "robustness.json",
@@ -235,7 +216,7 @@ def write_outputs(report: dict[str, Any], out_dir: Path) -> dict[str, Path]:
         "png": out_dir / "robustness.png",
     }
     paths["json"].write_text(json.dumps(report, indent=2), encoding="utf-8")
-    paths["html"].write_text(render_html(report), encoding="utf-8")
+    paths["html"].write_text(render_robustness_html(report), encoding="utf-8")
     fig = robustness_curves(report["curves"])
     if fig is not None:
         paths["png"].write_bytes(png_bytes(fig))

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import CmsnetError
-from .markdown import num, pct, table
+from .format import num, pct
 
 
 @dataclass(frozen=True)
@@ -375,74 +375,97 @@ def decide(
         "summary": [],
     }
     if not feasible:
-        decision["summary"].append(
-            f"No variant satisfies {stated}."
-            if stated
-            else f"No variant has a {key.label} value to rank by."
-        )
-        closest = _closest(ranked, fails)
-        if closest:
-            decision["closest"] = closest
-            decision["summary"].append(closest["text"])
-        for r in ranked:
-            r["verdict"] = "; ".join(f["text"] for f in fails[r["name"]].values()) or (
-                f"no {key.label}"
-            )
-            decision["lost"][r["name"]] = r["verdict"]
+        _explain_no_choice(decision, ranked, fails, key, stated)
         return decision
-
     best = feasible[0]
     decision["best"] = best["name"]
-    value = key.display(best.get(key.field))
-    decision["summary"].append(
-        f"Best{' satisfying ' + stated if stated else ''} by {key.label}: {best['name']} "
-        f"({value}; mIoU {pct(best.get('miou'))} %, drop {num(best.get('miou_drop_pp'))} pp, "
-        f"{num(best.get('fps_1'), '.1f')} FPS at batch 1"
-        f"{', measured on ' + best['measured_on'] if best.get('measured_on') else ''})."
-    )
+    decision["summary"].append(_best_sentence(best, key, stated))
     tied = [
         r for r in feasible if key.rounded(r.get(key.field)) == key.rounded(best.get(key.field))
     ]
     if len(tied) > 1:
         others = ", ".join(r["name"] for r in tied[1:])
         decision["tie"] = (
-            f"{best['name']} ties {others} on {key.label} ({value}); chosen by "
-            f"{_first_difference(best, tied[1], sort)}."
+            f"{best['name']} ties {others} on {key.label} ({key.display(best.get(key.field))}); "
+            f"chosen by {_first_difference(best, tied[1], sort)}."
         )
         decision["summary"].append(decision["tie"])
     best["verdict"] = "best"
-    names_feasible = {r["name"] for r in feasible}
+    feasible_names = {r["name"] for r in feasible}
     for r in ranked:
-        if r is best:
-            continue
-        f = fails[r["name"]]
-        if f:
-            why = "; ".join(x["text"] for x in f.values())
-        elif r.get(key.field) is None:
-            why = f"no {key.label} to rank by"
-        else:
-            dominators = [n for n in r["dominated_by"] if n in names_feasible]
-            if dominators:
-                by = best["name"] if best["name"] in dominators else dominators[0]
-                o = next(x for x in ranked if x["name"] == by)
-                why = (
-                    f"dominated by {by} (mIoU {pct(o['miou'])} % vs {pct(r['miou'])} %, "
-                    f"{o['fps_1']:.1f} vs {r['fps_1']:.1f} FPS)"
-                )
-            elif r in tied:
-                why = (
-                    f"ties {best['name']} on {key.label} ({value}) but lost the tie-break: "
-                    f"{best['name']} has {_first_difference(best, r, sort)}"
-                )
-            else:
-                worse = "lower" if key.higher_is_better else "larger"
-                why = (
-                    f"satisfies the constraints but has {worse} {key.label} than {best['name']} "
-                    f"({key.display(r.get(key.field))} vs {value})"
-                )
-        r["verdict"] = why
-        decision["lost"][r["name"]] = why
+        if r is not best:
+            why = _why_lost(r, best, ranked, feasible_names, tied, fails[r["name"]], sort)
+            r["verdict"] = decision["lost"][r["name"]] = why
     return decision
+
+
+def _explain_no_choice(
+    decision: dict[str, Any],
+    ranked: Sequence[dict[str, Any]],
+    fails: Mapping[str, Mapping[str, Mapping[str, Any]]],
+    key: SortKey,
+    stated: str,
+) -> None:
+    """With nothing feasible: say so, name the closest variant, and give each its failures."""
+    decision["summary"].append(
+        f"No variant satisfies {stated}."
+        if stated
+        else f"No variant has a {key.label} value to rank by."
+    )
+    closest = _closest(ranked, fails)
+    if closest:
+        decision["closest"] = closest
+        decision["summary"].append(closest["text"])
+    for r in ranked:
+        r["verdict"] = "; ".join(f["text"] for f in fails[r["name"]].values()) or (
+            f"no {key.label}"
+        )
+        decision["lost"][r["name"]] = r["verdict"]
+
+
+def _best_sentence(best: Mapping[str, Any], key: SortKey, stated: str) -> str:
+    return (
+        f"Best{' satisfying ' + stated if stated else ''} by {key.label}: {best['name']} "
+        f"({key.display(best.get(key.field))}; mIoU {pct(best.get('miou'))} %, "
+        f"drop {num(best.get('miou_drop_pp'))} pp, {num(best.get('fps_1'), '.1f')} FPS at batch 1"
+        f"{', measured on ' + best['measured_on'] if best.get('measured_on') else ''})."
+    )
+
+
+def _why_lost(
+    r: Mapping[str, Any],
+    best: Mapping[str, Any],
+    ranked: Sequence[Mapping[str, Any]],
+    feasible_names: set[str],
+    tied: Sequence[Mapping[str, Any]],
+    fails: Mapping[str, Mapping[str, Any]],
+    sort: str,
+) -> str:
+    """Why ``r`` is not ``best``: a failed constraint, no value, domination, a tie-break, or rank."""
+    key = SORT_KEYS[sort]
+    value = key.display(best.get(key.field))
+    if fails:
+        return "; ".join(x["text"] for x in fails.values())
+    if r.get(key.field) is None:
+        return f"no {key.label} to rank by"
+    dominators = [n for n in r["dominated_by"] if n in feasible_names]
+    if dominators:
+        by = best["name"] if best["name"] in dominators else dominators[0]
+        o = next(x for x in ranked if x["name"] == by)
+        return (
+            f"dominated by {by} (mIoU {pct(o['miou'])} % vs {pct(r['miou'])} %, "
+            f"{o['fps_1']:.1f} vs {r['fps_1']:.1f} FPS)"
+        )
+    if r in tied:
+        return (
+            f"ties {best['name']} on {key.label} ({value}) but lost the tie-break: "
+            f"{best['name']} has {_first_difference(best, r, sort)}"
+        )
+    worse = "lower" if key.higher_is_better else "larger"
+    return (
+        f"satisfies the constraints but has {worse} {key.label} than {best['name']} "
+        f"({key.display(r.get(key.field))} vs {value})"
+    )
 
 
 def _closest(
@@ -512,20 +535,3 @@ def compare(
     decision = decide(rows, min_fps, max_miou_drop, sort)
     rows.sort(key=lambda r: r["rank"])
     return {"rows": rows, "decision": decision, "notes": notes}
-
-
-def render_markdown(result: Mapping[str, Any]) -> str:
-    """The comparison as Markdown: decision, reasons, table (◆ = Pareto front), notes."""
-    from .html import compare_table_rows
-
-    decision = result["decision"]
-    out = ["# Artefact comparison", ""]
-    out += [*decision["summary"], ""]
-    if decision["lost"]:
-        out += [f"- **{name}**: {why}" for name, why in decision["lost"].items()]
-        out.append("")
-    header, cells = compare_table_rows(result["rows"])
-    out += [table(header, cells), "", "◆ = on the Pareto front (mIoU vs FPS at batch 1)."]
-    if result.get("notes"):
-        out += ["", "## Notes", "", *[f"- {n}" for n in result["notes"]]]
-    return "\n".join(out) + "\n"

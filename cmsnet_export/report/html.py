@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 
 from . import plots
-from .markdown import budget_table, float_nodes, frame_lists, num, pct
+from .format import compare_table_rows, gmacs, mib, num, pct
+from .markdown import budget_table, float_nodes, frame_lists
 
 CSS = """
 :root { --fg: #1d2330; --muted: #5b6475; --line: #d9dde5; --accent: #1f77b4; --bad: #b3261e;
@@ -116,8 +117,8 @@ def headline_html(report: Mapping[str, Any]) -> str:
         f"{esc(pct(acc.get('pixel_agreement'), 3))} %, "
         f"<strong>speedup ×{esc(num(report.get('speedup')))}</strong> at batch 1 "
         f"({esc(num(art1.get('fps'), '.1f'))} FPS vs {esc(num(ref1.get('fps'), '.1f'))} FPS "
-        f"reference), {macs / 1e9:.2f} GMACs, {model.get('params_keras', 0):,} params (Keras count), "
-        f"{report.get('artifact_bytes', 0) / 2**20:.1f} MiB."
+        f"reference), {gmacs(macs)} GMACs, {model.get('params_keras', 0):,} params (Keras count), "
+        f"{mib(report.get('artifact_bytes', 0))} MiB."
     )
 
 
@@ -218,24 +219,50 @@ def render_html(
     report: Mapping[str, Any],
     examples: tuple[np.ndarray, np.ndarray, Mapping[str, Any]] | None = None,
 ) -> str:
-    """The whole report page as a string."""
-    acc, lat, model = report["accuracy"], report["latency"], report["model"]
+    """The whole report page as a string, in report.md's order with the figures added."""
+    model = report["model"]
     title = (
         f"{report['name']} — {model['arrangement']} → {report['artifact']} ({report['precision']})"
     )
-    data = report.get("data") or {}
+    examples_limit = int(((report.get("recipe") or {}).get("report") or {}).get("examples") or 4)
     parts = [
         f"<h1>{esc(title)}</h1>",
         f'<p class="headline">{headline_html(report)}</p>',
-        f'<p class="muted">Data: {esc(data.get("source", ""))}; '
-        f"{len(data.get('eval_frames') or [])} eval frames ({esc(data.get('eval_split', ''))} split).</p>",
+        _data_html(report.get("data") or {}),
+        _figures_html(report),
+        "<h2>Latency</h2>",
+        _latency_table(report["latency"]),
+        _accuracy_tables(report["accuracy"]),
+        _budget_html(report),
+        _examples_html(examples, examples_limit),
+        "<h2>Where the compute goes</h2>",
+        figure_html(
+            plots.layer_macs(report),
+            "MACs per layer of the reference model (conv layers; the largest first).",
+            "layers",
+        ),
+        _steps_html(report.get("steps", [])),
+        _notes_html(report.get("notes") or []),
+        _artefact_html(report),
     ]
+    return page(title, "".join(parts))
+
+
+def _data_html(data: Mapping[str, Any]) -> str:
+    out = (
+        f'<p class="muted">Data: {esc(data.get("source", ""))}; '
+        f"{len(data.get('eval_frames') or [])} eval frames ({esc(data.get('eval_split', ''))} split).</p>"
+    )
     if data.get("builtin_sample"):
-        parts.append(
+        out += (
             '<p class="warning"><strong>Built-in generated sample data was used, not a real '
             "Kamino root.</strong> Accuracy here says nothing about real off-road performance.</p>"
         )
-    parts.append(
+    return out
+
+
+def _figures_html(report: Mapping[str, Any]) -> str:
+    return (
         '<div class="figures">'
         + figure_html(
             plots.latency_boxplot(report),
@@ -245,33 +272,23 @@ def render_html(
         + figure_html(plots.condition_bars(report), "mIoU per condition tag.", "conditions")
         + "</div>"
     )
-    parts += ["<h2>Latency</h2>", _latency_table(lat)]
-    parts.append(_accuracy_tables(acc))
-    parts.append(_budget_html(report))
-    examples_limit = int(((report.get("recipe") or {}).get("report") or {}).get("examples") or 4)
-    parts.append(_examples_html(examples, examples_limit))
-    parts.append("<h2>Where the compute goes</h2>")
-    parts.append(
-        figure_html(
-            plots.layer_macs(report),
-            "MACs per layer of the reference model (conv layers; the largest first).",
-            "layers",
-        )
+
+
+def _steps_html(steps: Sequence[Mapping[str, Any]]) -> str:
+    return "<h2>Steps</h2>" + table_html(
+        ["step", "seconds", "what changed"],
+        [[s["name"], num(s.get("seconds")), s.get("changed", "")] for s in steps],
     )
-    parts.append("<h2>Steps</h2>")
-    parts.append(
-        table_html(
-            ["step", "seconds", "what changed"],
-            [
-                [s["name"], num(s.get("seconds")), s.get("changed", "")]
-                for s in report.get("steps", [])
-            ],
-        )
-    )
-    if report.get("notes"):
-        parts.append(
-            "<h2>Notes</h2><ul>" + "".join(f"<li>{esc(n)}</li>" for n in report["notes"]) + "</ul>"
-        )
+
+
+def _notes_html(notes: Sequence[str]) -> str:
+    if not notes:
+        return ""
+    return "<h2>Notes</h2><ul>" + "".join(f"<li>{esc(n)}</li>" for n in notes) + "</ul>"
+
+
+def _artefact_html(report: Mapping[str, Any]) -> str:
+    model = report["model"]
     io = [
         f"{v['name']} {v['dtype']} {v['shape']}"
         for v in (model.get("inputs") or []) + (model.get("outputs") or [])
@@ -286,8 +303,7 @@ def render_html(
         f"environment: {esc(env.get('cpu', ''))}, {esc(env.get('threads', ''))} threads, "
         f"{esc(env.get('machine', ''))}, {esc(env.get('date', ''))}",
     ]
-    parts.append("<h2>Artefact</h2><ul>" + "".join(f"<li>{i}</li>" for i in items) + "</ul>")
-    return page(title, "".join(parts))
+    return "<h2>Artefact</h2><ul>" + "".join(f"<li>{i}</li>" for i in items) + "</ul>"
 
 
 def write_html(
@@ -300,56 +316,6 @@ def write_html(
 
 
 # --- compare --------------------------------------------------------------------------------------
-
-
-def compare_table_rows(rows: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[list[str]]]:
-    """The comparison table's header and formatted cells (shared by HTML and Markdown)."""
-    header = [
-        "artefact",
-        "arrangement",
-        "steps",
-        "precision",
-        "params",
-        "GMACs",
-        "MiB",
-        "mIoU %",
-        "drop pp",
-        "worst condition",
-        "FPS b1",
-        "FPS b4",
-        "std %",
-        "speedup",
-        "Pareto",
-        "measured on",
-    ]
-    cells = []
-    for r in rows:
-        worst = (
-            f"{r['worst_condition']} ({num(r['worst_drop_pp'])} pp)"
-            if r.get("worst_condition")
-            else "–"
-        )
-        cells.append(
-            [
-                str(r["name"]),
-                str(r.get("arrangement") or "–"),
-                str(r.get("steps") or "–"),
-                str(r.get("precision") or "–"),
-                f"{r['params']:,}" if r.get("params") is not None else "–",
-                num(r["macs"] / 1e9 if r.get("macs") is not None else None, ".3f"),
-                num(r["bytes"] / 2**20 if r.get("bytes") is not None else None, ".1f"),
-                pct(r.get("miou")),
-                num(r.get("miou_drop_pp")),
-                worst,
-                num(r.get("fps_1"), ".1f"),
-                num(r.get("fps_4"), ".1f"),
-                num(r.get("std_pct"), ".1f"),
-                "×" + num(r.get("speedup")) if r.get("speedup") is not None else "–",
-                "◆" if r.get("pareto") else "",
-                str(r.get("measured_on") or (r.get("machine") or {}).get("cpu") or "–"),
-            ]
-        )
-    return header, cells
 
 
 def render_compare_html(
@@ -404,6 +370,49 @@ def render_compare_html(
         for r in rows
     ]
     parts.append(f'<div class="scroll">{table_html(header, cells, classes, "compare")}</div>')
-    if notes:
-        parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{esc(n)}</li>" for n in notes) + "</ul>")
+    parts.append(_notes_html(notes))
+    return page(title, "".join(parts))
+
+
+# --- robustness -----------------------------------------------------------------------------------
+
+
+def render_robustness_html(report: Mapping[str, Any]) -> str:
+    """robustness.html: the curves as inline SVG, the method, and a table per impairment."""
+    title = f"Robustness — {Path(report['artifact']).name} vs {Path(report['reference']).name}"
+    parts = [
+        f"<h1>{esc(title)}</h1>",
+        f'<p class="muted">{len(report["frames"])} frames of {esc(report["data"])} '
+        f"({esc(report['split'])} split) at {report['input_size'][0]}×{report['input_size'][1]}.</p>",
+        figure_html(
+            plots.robustness_curves(report["curves"]),
+            "mIoU of the PyTorch reference and the artefact against impairment severity.",
+            "robustness",
+        ),
+    ]
+    for name, rows in report["curves"].items():
+        parts.append(
+            f"<h2>{esc(name)}</h2><p class='muted'>{esc(report['method'].get(name, ''))}</p>"
+        )
+        parts.append(
+            table_html(
+                [
+                    rows[0]["severity_label"] if rows else "severity",
+                    "reference mIoU %",
+                    "artefact mIoU %",
+                    "drop pp",
+                    "pixel agreement %",
+                ],
+                [
+                    [
+                        f"{r['severity_pct']:.1f}",
+                        pct(r["reference_miou"]),
+                        pct(r["artifact_miou"]),
+                        num(r["drop_pp"]),
+                        pct(r["agreement"]),
+                    ]
+                    for r in rows
+                ],
+            )
+        )
     return page(title, "".join(parts))

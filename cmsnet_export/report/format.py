@@ -1,0 +1,84 @@
+"""How every report and terminal summary writes a number: one rule per kind of number.
+
+report.md, report.html, ``compare`` (Markdown, HTML and the terminal) and the console summaries
+quote the same measurements; writing each kind in one place keeps them from drifting apart (a
+size shown as 8.0 MiB in one and 8.04 in another reads as two different files). A missing number
+is "–" everywhere.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+MISSING = "–"
+
+
+def pct(x: float | None, digits: int = 2, missing: str = MISSING) -> str:
+    """A 0–1 fraction (mIoU, agreement) as a percentage, without the % sign."""
+    return missing if x is None else f"{100 * x:.{digits}f}"
+
+
+def num(x: float | None, fmt: str = ".2f") -> str:
+    return MISSING if x is None else format(x, fmt)
+
+
+def mib(nbytes: float | None, digits: int = 1) -> str:
+    """A size in bytes as MiB (2**20), the unit every table and headline uses."""
+    return num(None if nbytes is None else nbytes / 2**20, f".{digits}f")
+
+
+def gmacs(macs: float | None, digits: int = 2) -> str:
+    """Multiply-accumulates as GMACs (1e9), the unit the thesis's table uses."""
+    return num(None if macs is None else macs / 1e9, f".{digits}f")
+
+
+COMPARE_HEADER = [
+    "artefact",
+    "arrangement",
+    "steps",
+    "precision",
+    "params",
+    "GMACs",
+    "MiB",
+    "mIoU %",
+    "drop pp",
+    "worst condition",
+    "FPS b1",
+    "FPS b4",
+    "std %",
+    "speedup",
+    "Pareto",
+    "measured on",
+]
+
+
+def compare_table_rows(rows: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[list[str]]]:
+    """The comparison table's header and cells (shared by the terminal, Markdown and HTML)."""
+    return list(COMPARE_HEADER), [_compare_cells(r) for r in rows]
+
+
+def _compare_cells(r: Mapping[str, Any]) -> list[str]:
+    worst = (
+        f"{r['worst_condition']} ({num(r['worst_drop_pp'])} pp)"
+        if r.get("worst_condition")
+        else MISSING
+    )
+    return [
+        str(r["name"]),
+        str(r.get("arrangement") or MISSING),
+        str(r.get("steps") or MISSING),
+        str(r.get("precision") or MISSING),
+        f"{r['params']:,}" if r.get("params") is not None else MISSING,
+        gmacs(r.get("macs"), 3),
+        mib(r.get("bytes")),
+        pct(r.get("miou")),
+        num(r.get("miou_drop_pp")),
+        worst,
+        num(r.get("fps_1"), ".1f"),
+        num(r.get("fps_4"), ".1f"),
+        num(r.get("std_pct"), ".1f"),
+        "×" + num(r.get("speedup")) if r.get("speedup") is not None else MISSING,
+        "◆" if r.get("pareto") else "",
+        str(r.get("measured_on") or (r.get("machine") or {}).get("cpu") or MISSING),
+    ]
