@@ -7,18 +7,37 @@ failure is a :class:`CmsnetError`, printed as one line with a non-zero exit.
 
 from __future__ import annotations
 
-import json
-import logging
 import sys
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
-from rich.table import Table
 from typer import _click as click
 
+from .artefact_metadata import ArtefactMetadata, parse_classes, resolve_metadata
+from .bench import bench as time_artefact
+from .bench import parse_batches, write_bench
+from .check import check as check_runtimes
+from .checkpoint import save_checkpoint
+from .data.synth import generate
+from .describe import describe as describe_artefact
 from .errors import CmsnetError
-from .progress import console
+from .evaluate_file import evaluate_file
+from .info import describe as describe_arrangement
+from .keras_import import import_keras
+from .log_setup import quiet_onnxruntime, warnings_as_lines
+from .pipeline import run_recipe
+from .predict import predict as predict_labels
+from .recipe import json_schema
+from .report import console
+from .report.compare import compare as compare_reports
+from .report.console import say
+from .report.html import render_compare_html
+from .report.markdown import render_compare_markdown
+from .robustness import robustness as measure_robustness
+from .train import load_train_config
+from .train import train as train_model
+from .verify import verify as verify_folder
 
 app = typer.Typer(
     add_completion=False,
@@ -38,10 +57,6 @@ def _size(text: str) -> tuple[int, int]:
     return h, w
 
 
-def say(message: str) -> None:
-    console.print(message, highlight=False, soft_wrap=True)
-
-
 # An ONNX file without cmsnet-export metadata says nothing about its preprocessing or classes:
 # these two options stand in for it (they never override an artefact's own metadata).
 InputFormatOption = Annotated[
@@ -57,10 +72,8 @@ ClassesOption = Annotated[
 ]
 
 
-def _metadata(path: Path, input_format: str | None, classes: str | None) -> Any:
+def _metadata(path: Path, input_format: str | None, classes: str | None) -> ArtefactMetadata | None:
     """The artefact's metadata (or the options standing in for it); ``None`` for a checkpoint."""
-    from .artefact_metadata import parse_classes, resolve_metadata
-
     if path.suffix != ".onnx":
         return None
     if input_format not in (None, "float_nchw", "uint8_nhwc"):
@@ -77,13 +90,7 @@ def run(
     out: Annotated[Path | None, typer.Option(help="output folder (default ./artifacts)")] = None,
 ) -> None:
     """Run a recipe: steps → ONNX artefact → report in OUT/<recipe name>/."""
-    from .pipeline import run_recipe
-
-    folder = run_recipe(recipe, data_root=data, out_dir=out, log=say)
-    say(f"[green]wrote {folder}[/green] (report.md, report.json)")
-    md = folder / "report.md"
-    if md.exists():
-        say(md.read_text().split("\n\n")[1])
+    console.print_run(run_recipe(recipe, data_root=data, out_dir=out, log=say))
 
 
 @app.command()
@@ -94,30 +101,11 @@ def info(
     as_json: Annotated[bool, typer.Option("--json", help="one JSON object")] = False,
 ) -> None:
     """Parameters (PyTorch and Keras-style), conv MACs, output stride and the layer table."""
-    from .info import describe
-
-    d = describe(arrangement, classes, _size(input))
+    d = describe_arrangement(arrangement, classes, _size(input))
     if as_json:
-        typer.echo(json.dumps(d))
-        return
-    table = Table(title=f"{d['arrangement']} at {input}, {classes} classes")
-    for col in ("layer", "kind", "in", "out", "params", "MMACs"):
-        table.add_column(col, justify="right" if col in ("params", "MMACs") else "left")
-    for row in d["layers"]:
-        table.add_row(
-            row["name"],
-            row["kind"],
-            "×".join(map(str, row["in_shape"])),
-            "×".join(map(str, row["out_shape"])),
-            f"{row['params']:,}",
-            f"{row['macs'] / 1e6:.1f}",
-        )
-    console.print(table)
-    say(
-        f"{d['arrangement']}: OS{d['output_stride']} {d['pyramid'].upper()}"
-        f"{' + shortcut' if d['shortcut'] else ''}; params {d['params']:,} (PyTorch), "
-        f"{d['params_keras']:,} (Keras-style, as in the thesis); {d['macs'] / 1e9:.3f} GMACs"
-    )
+        console.print_json(d)
+    else:
+        console.print_info(d, input, classes)
 
 
 @app.command()
@@ -128,10 +116,7 @@ def synth(
     size: Annotated[str, typer.Option(help="frame HxW")] = "1208x1920",
 ) -> None:
     """Generate Kamino-format scenes (LabelMe JSON with embedded JPEG, layout, manifest)."""
-    from .data.synth import generate
-
-    root = generate(out_dir, frames=frames, seed=seed, size=_size(size))
-    say(f"wrote {frames} frames to {root}")
+    console.print_synth(frames, generate(out_dir, frames=frames, seed=seed, size=_size(size)))
 
 
 @app.command()
@@ -140,14 +125,10 @@ def train(
     max_steps: Annotated[int | None, typer.Option(help="stop after this step (resumable)")] = None,
 ) -> None:
     """Train an arrangement on a Kamino root's train split (CPU), resumable; writes safetensors."""
-    from .train import load_train_config
-    from .train import train as run_training
-
     cfg = load_train_config(config)
-    result = run_training(cfg, max_steps=max_steps, log=say)
+    result = train_model(cfg, max_steps=max_steps, log=say)
     if result["finished"]:
-        test = result["metrics"]["test"]
-        say(f"[green]wrote {cfg.output}[/green]: test mIoU {100 * (test['miou'] or 0):.1f} %")
+        console.print_trained(cfg.output, result["metrics"]["test"])
 
 
 @app.command("import-keras")
@@ -163,20 +144,11 @@ def import_keras_(
     ] = "483x769",
 ) -> None:
     """Keras/TensorFlow CMSNet weights → a checkpoint (+ sidecar with provenance), no TensorFlow."""
-    from .checkpoint import save_checkpoint
-    from .keras_import import import_keras
-
     if out.suffix != ".safetensors":
         raise CmsnetError("--out must end in .safetensors", out)
     ckpt = import_keras(weights, arrangement, classes, _size(input))
     save_checkpoint(ckpt.model, out, ckpt.class_names, ckpt.meta)
-    prov = ckpt.meta["provenance"]
-    say(
-        f"[green]wrote {out}[/green]: {ckpt.config.name}, {ckpt.config.num_classes} classes at "
-        f"{input}, {len(prov['layer_map'])} variables from {prov['format']} "
-        f"(Keras {prov['keras_version'] or 'version not recorded'}), "
-        f"{ckpt.config.padding} padding, {ckpt.config.dilation} dilation"
-    )
+    console.print_imported(out, input, ckpt.config, ckpt.meta["provenance"])
 
 
 @app.command("eval")
@@ -194,18 +166,14 @@ def eval_(
     classes: ClassesOption = None,
 ) -> None:
     """Every metric per class, overall and per condition, on a split of a Kamino tree."""
-    from .evaluate_cli import evaluate_model
-
     metadata = _metadata(model, input_format, classes) if model.is_file() else None
-    result = evaluate_model(
+    result = evaluate_file(
         model, data, split, frames, _size(input) if input else None, strict, say, metadata
     )
     if as_json:
-        typer.echo(json.dumps(result))
-        return
-    from .evaluate_cli import print_evaluation
-
-    print_evaluation(result, console)
+        console.print_json(result)
+    else:
+        console.print_evaluation(result)
 
 
 # --- comparison, checking and benchmarking commands (issue 6) start ---
@@ -234,14 +202,7 @@ def compare(
     ] = False,
 ) -> None:
     """One table of every artefact, the Pareto front, and the best variant under constraints."""
-    from rich import box
-
-    from .report.compare import compare as run_compare
-    from .report.format import compare_table_rows
-    from .report.html import render_compare_html
-    from .report.markdown import render_compare_markdown
-
-    result = run_compare(reports, min_fps, max_miou_drop, sort, allow_mixed)
+    result = compare_reports(reports, min_fps, max_miou_drop, sort, allow_mixed)
     if md is not None:
         md.write_text(render_compare_markdown(result), encoding="utf-8")
     if html is not None:
@@ -250,42 +211,9 @@ def compare(
             encoding="utf-8",
         )
     if as_json:
-        typer.echo(json.dumps(result))
-        return
-    header, cells = compare_table_rows(result["rows"])
-    # two tables, so each fits a terminal: the numbers that rank, then what each artefact is
-    what = ("arrangement", "steps", "precision", "params", "GMACs", "MiB")
-    best = result["decision"]["best"]
-    for title, columns in (
-        ("artefacts, best first (◆ = Pareto front: mIoU vs FPS at batch 1)", None),
-        ("what each artefact is", what),
-    ):
-        keep = [
-            i
-            for i, h in enumerate(header)
-            if i == 0 or (h in columns if columns else h not in (*what, "measured on"))
-        ]
-        table = Table(title=title, box=box.SIMPLE_HEAD)
-        for i in keep:
-            table.add_column(
-                "◆" if header[i] == "Pareto" else header[i],
-                justify="left" if i == 0 or header[i] in what else "right",
-                no_wrap=header[i] not in ("steps", "worst condition"),  # never cut a number
-            )
-        for row, cell in zip(result["rows"], cells, strict=True):
-            table.add_row(
-                *(cell[i] for i in keep), style="bold green" if row["name"] == best else None
-            )
-        console.print(table)
-    for line in result["decision"]["summary"]:
-        say(line)
-    for name, why in result["decision"]["lost"].items():
-        say(f"  {name}: {why}")
-    for note in result["notes"]:
-        say(f"[yellow]note:[/yellow] {note}")
-    for path in (md, html):
-        if path is not None:
-            say(f"wrote {path}")
+        console.print_json(result)
+    else:
+        console.print_comparison(result, written=(md, html))
 
 
 @app.command()
@@ -309,9 +237,7 @@ def check(
     classes: ClassesOption = None,
 ) -> None:
     """Same frames in every runtime present; exit 1 if one disagrees with ONNX Runtime CPU."""
-    from .check import check as run_check
-
-    result = run_check(
+    result = check_runtimes(
         artifact,
         data,
         frames,
@@ -323,46 +249,12 @@ def check(
         metadata=_metadata(artifact, input_format, classes),
     )
     if as_json:
-        typer.echo(json.dumps(result))
+        console.print_json(result)
+        console.print_check_failures(result)
     else:
-        from rich import box
-
-        table = Table(
-            title=f"{artifact} on {len(result['frames'])} frames ({result['data']})",
-            box=box.SIMPLE_HEAD,
-        )
-        for col in ("runtime", "agree %", "worst %", "max|Δ|", "mIoU %", "ms", "FPS", ""):
-            table.add_column(col, justify="left" if col == "runtime" else "right", no_wrap=True)
-        for name, r in result["runtimes"].items():
-            if "error" in r:
-                table.add_row(name, *["–"] * 6, "[red]FAIL[/red]")
-                continue
-            lat = r["latency"]
-            table.add_row(
-                name,
-                f"{100 * r['agreement']:.3f}",
-                f"{100 * r['min_frame_agreement']:.3f}",
-                "–" if r["max_abs_diff"] is None else f"{r['max_abs_diff']:.2e}",
-                "–" if r["miou"] is None else f"{100 * r['miou']:.2f}",
-                f"{lat['mean_ms']:.2f}",
-                f"{lat['fps']:.1f}",
-                "[green]ok[/green]" if r["passed"] else "[red]FAIL[/red]",
-            )
-        console.print(table)
-        for name, r in result["runtimes"].items():
-            say(f"[dim]{name}: {r.get('runtime') or r.get('error')}[/dim]")
-        for name, why in result["unavailable"].items():
-            say(f"[dim]{name}: not checked, {why}[/dim]")
-        for note in result["notes"]:
-            say(f"[yellow]note:[/yellow] {note}")
+        console.print_check(result, artifact, threshold)
     if not result["passed"]:
-        for failure in result["failures"]:
-            console.print(f"[red]check failed:[/red] {failure}", highlight=False, soft_wrap=True)
         raise SystemExit(1)
-    if not as_json:
-        say(
-            f"[green]all {len(result['runtimes'])} runtime(s) agree[/green] (≥ {100 * threshold:.2f} %)"
-        )
 
 
 @app.command()
@@ -381,10 +273,7 @@ def bench(
     ] = None,
 ) -> None:
     """Time an artefact on this machine (numpy + a runtime only); JSON for `compare`."""
-    from .bench import bench as run_bench
-    from .bench import parse_batches, summary_lines, write_bench
-
-    result = run_bench(
+    result = time_artefact(
         artifact,
         runtime,
         [p for p in providers.split(",") if p] or None,
@@ -393,10 +282,7 @@ def bench(
         parse_batches(batches),
         threads,
     )
-    path = write_bench(result, out)
-    for line in summary_lines(result):
-        say(line)
-    say(f"[green]wrote {path}[/green]")
+    console.print_bench(result, write_bench(result, out))
 
 
 @app.command()
@@ -417,13 +303,11 @@ def robustness(
     classes: ClassesOption = None,
 ) -> None:
     """Fog and Gaussian-noise curves: reference vs artefact mIoU at increasing severity."""
-    from .robustness import robustness as run_robustness
-
     try:
         parsed = [float(v) for v in levels.split(",") if v.strip()]
     except ValueError:
         raise CmsnetError(f"--levels: expected numbers such as 0,0.5,1, got {levels!r}") from None
-    result = run_robustness(
+    result = measure_robustness(
         artifact,
         reference,
         data,
@@ -433,14 +317,7 @@ def robustness(
         log=say,
         metadata=_metadata(artifact, input_format, classes),
     )
-    for name, rows in result["curves"].items():
-        worst = max(rows, key=lambda r: r["drop_pp"] if r["drop_pp"] is not None else -1e9)
-        say(
-            f"{name}: worst drop {worst['drop_pp']:.2f} pp at {worst['severity_pct']:.1f} %"
-            if worst["drop_pp"] is not None
-            else f"{name}: no mIoU"
-        )
-    say(f"[green]wrote {out}/robustness.json, robustness.html, robustness.png[/green]")
+    console.print_robustness(result, out)
 
 
 # --- comparison, checking and benchmarking commands (issue 6) end ---
@@ -451,13 +328,7 @@ def verify(
     folder: Annotated[Path, typer.Argument(help="an artefact folder (report.json inside)")],
 ) -> None:
     """Re-hash the artefact and re-check its accuracy on a few frames against its report."""
-    from .verify import verify as run_verify
-
-    result = run_verify(folder)
-    say(
-        f"[green]verified[/green] {folder}: sha256 ok, mIoU {100 * (result['miou_measured'] or 0):.2f} % "
-        f"on {result['frames']} frames (report {100 * (result['miou_report'] or 0):.2f} %)"
-    )
+    console.print_verified(folder, verify_folder(folder))
 
 
 @app.command()
@@ -466,15 +337,11 @@ def describe(
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """What an artefact says about itself: metadata, I/O, ops, MACs, size, each conv's precision."""
-    from .describe import describe as run_describe
-    from .describe import describe_lines
-
-    result = run_describe(artifact)
+    result = describe_artefact(artifact)
     if as_json:
-        typer.echo(json.dumps(result))
-        return
-    for line in describe_lines(result):
-        say(line)
+        console.print_json(result)
+    else:
+        console.print_description(result)
 
 
 @app.command()
@@ -499,11 +366,9 @@ def predict(
     classes: ClassesOption = None,
 ) -> None:
     """Colourised labels (the report's palette) for the team's own images and videos."""
-    from .predict import predict as run_predict
-
     if runtime not in ("onnxruntime", "openvino"):
         raise CmsnetError(f"--runtime: expected onnxruntime or openvino, got {runtime!r}")
-    result = run_predict(
+    result = predict_labels(
         artifact,
         inputs,
         out,
@@ -513,13 +378,9 @@ def predict(
         compare=compare,
         threads=threads,
         metadata=_metadata(artifact, input_format, classes),
-        warn=lambda line: console.print(
-            f"[yellow]{line}[/yellow]", highlight=False, soft_wrap=True
-        ),
+        warn=console.warn,
     )
-    say(f"[green]wrote {len(result.written)} file(s) to {out}[/green] ({result.frames} frames)")
-    for name, agreement in result.agreement.items():
-        say(f"{name}: the two artefacts agree on {100 * agreement:.2f} % of pixels")
+    console.print_predictions(result, out)
     if result.failed:
         raise CmsnetError(
             f"{len(result.failed)} input(s) could not be read: " + ", ".join(result.failed), out
@@ -529,29 +390,20 @@ def predict(
 @app.command()
 def schema() -> None:
     """Print the recipe JSON Schema (for editors)."""
-    from .recipe import json_schema
-
-    typer.echo(json.dumps(json_schema(), indent=2))
-
-
-def quiet_onnxruntime() -> None:
-    """ONNX Runtime warns about every unused initializer quantization leaves; keep errors only."""
-    import onnxruntime
-
-    onnxruntime.set_default_logger_severity(3)
+    console.print_json(json_schema(), indent=2)
 
 
 def main(argv: list[str] | None = None) -> None:
     args = list(sys.argv[1:] if argv is None else argv)
     if args and args[0].endswith((".yaml", ".yml")):
         args.insert(0, "run")
-    logging.basicConfig(format="warning: %(message)s", level=logging.WARNING)
+    warnings_as_lines()
     quiet_onnxruntime()
     try:
         # typer (non-standalone) turns Ctrl-C/SIGTERM into a returned 130 and `Exit(n)` into n
         code = app(args, standalone_mode=False)
     except CmsnetError as exc:
-        console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
+        console.print_error(exc)
         raise SystemExit(2) from None
     except KeyboardInterrupt:
         code = 130
@@ -561,6 +413,6 @@ def main(argv: list[str] | None = None) -> None:
     except typer.Abort:
         raise SystemExit(1) from None
     if code == 130:
-        console.print("[red]interrupted[/red]: nothing was published")
+        console.print_interrupted()
     if isinstance(code, int) and code:
         raise SystemExit(code)

@@ -1,4 +1,9 @@
-"""``cmsnet-export eval``: a checkpoint or an ONNX file on a split of a Kamino tree."""
+"""A model file, checkpoint or ONNX, scored on a split of a Kamino tree (``cmsnet-export eval``).
+
+The recipe's report compares a reference with its artefact on the recipe's frames; this scores
+one file on its own, whatever made it, so a checkpoint from training, an artefact from a recipe
+and an ONNX file from elsewhere are measured the same way.
+"""
 
 from __future__ import annotations
 
@@ -6,10 +11,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from rich.console import Console
-from rich.table import Table
-
 from .artefact_metadata import ArtefactMetadata
+from .checkpoint import load_checkpoint
 from .data.kamino import load_frames
 from .data.sample import resolve_data
 from .errors import CmsnetError
@@ -32,13 +35,11 @@ def _predictor(
                 raise CmsnetError("the graph has no static input size; give --input HxW", model)
             size = (int(dims[0]), int(dims[1]))
         return predictor, size, predictor.metadata.class_names
-    from .checkpoint import load_checkpoint
-
     ckpt = load_checkpoint(model)
     return TorchPredictor(ckpt.model), size or tuple(ckpt.config.input_size), ckpt.class_names  # type: ignore[return-value]
 
 
-def evaluate_model(
+def evaluate_file(
     model: Path,
     data_root: Path | None,
     split: str,
@@ -59,27 +60,3 @@ def evaluate_model(
         "input_size": list(size),
         **result.to_dict(),
     }
-
-
-def print_evaluation(result: dict[str, Any], console: Console) -> None:
-    def pct(v: float | None) -> str:
-        return "absent" if v is None else f"{100 * v:.2f}"
-
-    table = Table(
-        title=f"{result['model']} on {result['data']} ({result['split']}, {result['frames']} frames)"
-    )
-    for col in ("class", "IoU %", "acc %", "pixels"):
-        table.add_column(col)
-    for name, s in result["per_class"].items():
-        table.add_row(name, pct(s["iou"]), pct(s["acc"]), f"{s['pixels']:,}")
-    console.print(table)
-    cond = Table(title="per condition")
-    for col in ("condition", "frames", "mIoU %", "headline mIoU %", "Pacc %"):
-        cond.add_column(col)
-    for tag, s in result["per_condition"].items():
-        cond.add_row(tag, str(s["frames"]), pct(s["miou"]), pct(s["miou_headline"]), pct(s["pacc"]))
-    console.print(cond)
-    console.print(
-        f"mIoU {pct(result['miou'])} %, headline mIoU {pct(result['miou_headline'])} %, "
-        f"FWIoU {pct(result['fwiou'])} %, Pacc {pct(result['pacc'])} %, mCPacc {pct(result['mcpacc'])} %"
-    )
