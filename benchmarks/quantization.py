@@ -26,6 +26,7 @@ from cmsnet_export.evaluate import Evaluation
 from cmsnet_export.log_setup import quiet_onnxruntime
 from cmsnet_export.steps import STEPS
 from cmsnet_export.steps.calibration import FrameReader, select_calibration_frames
+from cmsnet_export.steps.quantize import QuantizeConfig
 from cmsnet_export.variants import RecipeVariants
 
 
@@ -42,13 +43,16 @@ def main() -> None:
     v = RecipeVariants.load(args.recipe, args.data, "cmsnet-bench-")
     base, steps, work = v.base, v.steps, v.work
     quant_cfg = steps["quantize"]
+    assert isinstance(quant_cfg, QuantizeConfig)
 
     def export(name: str, remove_cfg: object) -> Path:
         ctx = v.fork(base, model=base.reference)
         STEPS["remove"].apply(remove_cfg, ctx)
         return v.export_fp32(ctx, name)
 
-    naive_fp32 = export("naive", STEPS["remove"].config(softmax="keep", dropout=True))
+    naive_fp32 = export(
+        "naive", STEPS["remove"].config.model_validate({"softmax": "keep", "dropout": True})
+    )
     fp32 = export("exact", steps["remove"])
     calib = select_calibration_frames(base.data.frames, base.eval_frames, quant_cfg.calibration)
     _, calib_images, _ = base.load(calib)

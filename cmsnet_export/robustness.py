@@ -105,14 +105,7 @@ def robustness(
     ``out_dir`` when given. Level 0 is the clean frames, evaluated once and shared by the curves.
     """
     artifact_onnx, reference_checkpoint = Path(artifact_onnx), Path(reference_checkpoint)
-    if not artifact_onnx.is_file():
-        raise CmsnetError("ONNX file not found", artifact_onnx)
-    unknown = [i for i in impairments if i not in IMPAIRMENTS]
-    if unknown:
-        raise CmsnetError(f"unknown impairments {unknown}; known: {', '.join(IMPAIRMENTS)}")
-    levels = sorted({float(v) for v in levels})
-    if not levels or levels[0] < 0 or levels[-1] > 1:
-        raise CmsnetError(f"levels must lie in 0–1, got {list(levels)}")
+    levels = _checked_levels(artifact_onnx, impairments, levels)
     checkpoint = load_checkpoint(reference_checkpoint)
     size = (int(checkpoint.config.input_size[0]), int(checkpoint.config.input_size[1]))
     predictors: dict[str, Predictor] = {
@@ -149,6 +142,21 @@ def robustness(
     if out_dir is not None:
         write_outputs(report, Path(out_dir))
     return report
+
+
+def _checked_levels(
+    artifact_onnx: Path, impairments: Sequence[str], levels: Sequence[float]
+) -> list[float]:
+    """The levels in order, once the artefact, the impairments and the levels are all valid."""
+    if not artifact_onnx.is_file():
+        raise CmsnetError("ONNX file not found", artifact_onnx)
+    unknown = [i for i in impairments if i not in IMPAIRMENTS]
+    if unknown:
+        raise CmsnetError(f"unknown impairments {unknown}; known: {', '.join(IMPAIRMENTS)}")
+    ordered = sorted({float(v) for v in levels})
+    if not ordered or ordered[0] < 0 or ordered[-1] > 1:
+        raise CmsnetError(f"levels must lie in 0–1, got {ordered}")
+    return ordered
 
 
 def _artifact_predictor(

@@ -1,0 +1,50 @@
+"""RecipeVariants: what the benchmarks build their side-by-side variants with.
+
+A variant must own its model, folder and notes (a later variant built from the same source must
+not see an earlier one's BN fusion or files), and all variants are scored against the reference.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import torch
+from conftest import write_recipe
+
+from cmsnet_export.steps import STEPS
+from cmsnet_export.variants import RecipeVariants
+
+STEPS_YAML = (
+    "  - remove: {softmax: argmax, dropout: true}\n  - fuse_bn: {}\n  - export: {opset: 17}\n"
+)
+
+
+def batch_norms(model: torch.nn.Module) -> int:
+    return sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
+
+
+def test_forks_own_their_model_and_folder_and_are_measured_together(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    recipe = write_recipe(tmp_path / "variants.yaml", tiny_checkpoint, tiny_data, STEPS_YAML)
+    v = RecipeVariants.load(recipe, None, "cmsnet-test-variants-")
+    try:
+        assert set(v.steps) == {"remove", "fuse_bn", "export"} and len(v.frames) > 0
+        ctx = v.fork(v.base, model=v.base.reference)
+        assert ctx.model is not v.base.reference and ctx.workdir == v.base.workdir
+        ctx.notes.append("only this variant's")
+        assert v.base.notes == []
+        STEPS["remove"].apply(v.steps["remove"], ctx)
+        bn_before = batch_norms(ctx.model)
+        path = v.export_fp32(ctx, "exact")
+        assert path.is_file() and path.parent == v.work / "exact"
+        # BN fusion ran on a fork: the source still has every BatchNorm for later steps
+        assert bn_before > 0 and batch_norms(ctx.model) == bn_before
+        assert batch_norms(v.base.reference) == bn_before
+        results, timed = v.measure({"exact": path}, iterations=2, threads=1)
+        assert set(results) == set(timed) == {"reference", "exact"}
+        assert results["exact"].agreement is not None and results["exact"].agreement > 0.999
+        assert timed["exact"]["iterations"] == 2 and timed["reference"]["mean_ms"] > 0
+    finally:
+        shutil.rmtree(v.work)
