@@ -643,7 +643,7 @@ def test_builtin_sample_holds_every_condition_in_val_and_test(tmp_path: Path) ->
     """The recipes' default sample, as the reader counts it: a budget fitted on val and reported
     on test sees ≥ 6 frames of every condition and terrain in each (the plan does not depend on
     the frame size, so a small rendering of the same plan is read back)."""
-    from cmsnet_export.data.synth import MIN_EVAL_FRAMES, _plan
+    from cmsnet_export.data.synth import MIN_EVAL_FRAMES, plan_sequences
     from cmsnet_export.recipe import DataRef
 
     ref = DataRef()
@@ -661,7 +661,7 @@ def test_builtin_sample_holds_every_condition_in_val_and_test(tmp_path: Path) ->
     # not one lucky seed: the plan guarantees it for any seed at this size
     for seed in range(10):
         per_split: dict[str, dict[str, int]] = {"val": {}, "test": {}, "train": {}}
-        for seq in _plan(ref.sample_frames, seed):
+        for seq in plan_sequences(ref.sample_frames, seed):
             for tag in (seq.condition, seq.terrain, *(("dusty",) if seq.dusty else ())):
                 per_split[seq.split][tag] = per_split[seq.split].get(tag, 0) + seq.length
         for split in ("val", "test"):
