@@ -7,13 +7,15 @@ lets :func:`generate` write into a non-empty folder), so its name and version li
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ...errors import DataError
+from ...progress import progress_bar
 from ..labelme import write_labelme
 from .plan import (
     CONDITION_FRACTIONS,
@@ -108,7 +110,7 @@ def _write_frames(
     number, frame index), so a frame does not depend on how many frames came before it.
     """
     rows: list[ManifestRow] = []
-    with _Progress(progress, sum(seq.length for seq in plan)) as advance:
+    with _frame_counter(progress, sum(seq.length for seq in plan)) as advance:
         for seq in plan:
             world = make_world(seq, seed, size)
             for index in range(seq.length):
@@ -183,25 +185,16 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
     path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
 
 
-class _Progress:
-    """A rich progress bar when asked for, else a no-op; ``with`` yields an ``advance()``."""
-
-    def __init__(self, enabled: bool, total: int) -> None:
-        self.enabled, self.total, self._bar = enabled, total, None
-
-    def __enter__(self) -> Callable[[], None]:
-        if not self.enabled:
-            return lambda: None
-        from rich.progress import Progress
-
-        self._bar = Progress(transient=False)
-        self._bar.start()
-        task = self._bar.add_task("generating Kamino-format frames", total=self.total)
-        return lambda: self._bar.advance(task) if self._bar else None
-
-    def __exit__(self, *exc: object) -> None:
-        if self._bar is not None:
-            self._bar.stop()
+@contextmanager
+def _frame_counter(enabled: bool, total: int) -> Iterator[Callable[[], None]]:
+    """The project's progress bar (silent under ``CMSNET_QUIET``) when ``enabled``; yields the
+    function that counts one frame."""
+    if not enabled:
+        yield lambda: None
+        return
+    with progress_bar() as bar:
+        task = bar.add_task("generating Kamino-format frames", total=total, info="")
+        yield lambda: bar.advance(task)
 
 
 # --------------------------------------------------------------------------------------------
