@@ -188,6 +188,32 @@ def scan_kamino(
     _check_fractions(val_fraction, test_fraction)
     if manifest is None and (root / "manifest.csv").is_file():
         manifest = root / "manifest.csv"
+    rows = _listed_rows(root, manifest, strict)
+    splits = _given_splits(rows, lists, strict)
+    missing = [rel for rel in rows if rel not in splits]
+    free = [s for s in SPLITS if s not in set(lists or ())]
+    if missing and not free:
+        logger.warning("%d frame(s) are in none of the list files and are ignored", len(missing))
+        rows = {rel: row for rel, row in rows.items() if rel in splits}
+    elif missing:
+        missing = _split_the_rest(
+            splits, missing, free, not lists, seed, val_fraction, test_fraction
+        )
+    return KaminoSet(
+        root=root,
+        frames=_frames(root, rows, splits),
+        source=f"kamino root {root}",
+        extra={
+            "manifest": str(manifest) if manifest else None,
+            "lists": {k: str(v) for k, v in (lists or {}).items()},
+            "split_seed": seed if missing else None,
+        },
+    )
+
+
+def _listed_rows(root: Path, manifest: Path | None, strict: bool) -> dict[str, dict[str, str]]:
+    """The frames of the tree and what is known of them: the manifest's rows when there is one
+    (unlisted files are ignored, with a warning), else every LabelMe file with nothing known."""
     on_disk = _list_json(root)
     rows: dict[str, dict[str, str]]
     if manifest is not None:
@@ -201,39 +227,57 @@ def scan_kamino(
         rows = {rel: {} for rel in on_disk}
     if not rows:
         raise DataError("no LabelMe .json frame found", manifest or root)
+    return rows
 
-    splits: dict[str, str] = {
-        rel: row["split"] for rel, row in rows.items() if row.get("split") and not lists
-    }
-    if lists:
-        for split_name, list_path in lists.items():
-            split_name = _check_split(split_name, Path(list_path))
-            for rel in _read_list(Path(list_path), rows, strict):
-                splits[rel] = split_name
-    missing = [rel for rel in rows if rel not in splits]
-    if missing:
-        fixed = set(lists or ())
-        free = [s for s in SPLITS if s not in fixed]
-        if not free:
-            logger.warning(
-                "%d frame(s) are in none of the list files and are ignored", len(missing)
-            )
-            rows = {rel: row for rel, row in rows.items() if rel in splits}
-        else:
-            if not lists:
-                # A manifest that splits only some frames of a sequence: the rest follow them,
-                # or near-duplicates of test frames would land in training.
-                known: dict[str, Counter[str]] = defaultdict(Counter)
-                for rel, split in splits.items():
-                    known[sequence_of(rel)][split] += 1
-                for rel in [r for r in missing if sequence_of(r) in known]:
-                    splits[rel] = known[sequence_of(rel)].most_common(1)[0][0]
-                missing = [rel for rel in missing if rel not in splits]
-            sizes = Counter(sequence_of(rel) for rel in missing)
-            by_seq = split_by_sequence(sizes, seed, val_fraction, test_fraction, free)
-            for rel in missing:
-                splits[rel] = by_seq[sequence_of(rel)]
 
+def _given_splits(
+    rows: Mapping[str, Mapping[str, str]], lists: Mapping[str, Path] | None, strict: bool
+) -> dict[str, str]:
+    """The splits the list files give when there are any, else those of the manifest."""
+    if not lists:
+        return {rel: row["split"] for rel, row in rows.items() if row.get("split")}
+    splits: dict[str, str] = {}
+    for split_name, list_path in lists.items():
+        split_name = _check_split(split_name, Path(list_path))
+        for rel in _read_list(Path(list_path), rows, strict):
+            splits[rel] = split_name
+    return splits
+
+
+def _split_the_rest(
+    splits: dict[str, str],
+    missing: Sequence[str],
+    free: Sequence[str],
+    follow_sequences: bool,
+    seed: int,
+    val_fraction: float,
+    test_fraction: float,
+) -> list[str]:
+    """Give the ``missing`` frames a split (in ``splits``); return those split by the seed.
+
+    With ``follow_sequences`` (a manifest that splits only some frames of a sequence), a frame
+    first takes its sequence's split, or near-duplicates of test frames would land in training.
+    The others get a seeded split by sequence over the ``free`` splits.
+    """
+    rest = list(missing)
+    if follow_sequences:
+        known: dict[str, Counter[str]] = defaultdict(Counter)
+        for rel, split in splits.items():
+            known[sequence_of(rel)][split] += 1
+        for rel in [r for r in rest if sequence_of(r) in known]:
+            splits[rel] = known[sequence_of(rel)].most_common(1)[0][0]
+        rest = [rel for rel in rest if rel not in splits]
+    sizes = Counter(sequence_of(rel) for rel in rest)
+    by_sequence = split_by_sequence(sizes, seed, val_fraction, test_fraction, free)
+    for rel in rest:
+        splits[rel] = by_sequence[sequence_of(rel)]
+    return rest
+
+
+def _frames(
+    root: Path, rows: Mapping[str, Mapping[str, str]], splits: Mapping[str, str]
+) -> list[Frame]:
+    """The frames in path order, tagged from the manifest or else from their folder names."""
     frames: list[Frame] = []
     unknown = 0
     for rel in sorted(rows):
@@ -260,16 +304,7 @@ def scan_kamino(
             root,
             UNKNOWN,
         )
-    return KaminoSet(
-        root=root,
-        frames=frames,
-        source=f"kamino root {root}",
-        extra={
-            "manifest": str(manifest) if manifest else None,
-            "lists": {k: str(v) for k, v in (lists or {}).items()},
-            "split_seed": seed if missing else None,
-        },
-    )
+    return frames
 
 
 def load_frame(
