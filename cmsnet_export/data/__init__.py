@@ -4,7 +4,7 @@ Everything a pipeline needs from data is importable from here; see the submodule
 piece works the way it does.
 """
 
-from cmsnet_export.data.kamino import (
+from .kamino import (
     CONDITIONS,
     DEFAULT_SIZE,
     SPLITS,
@@ -21,7 +21,7 @@ from cmsnet_export.data.kamino import (
     split_by_sequence,
     spread,
 )
-from cmsnet_export.data.labelme import (
+from .labelme import (
     CLASS_IDS,
     CLASSES,
     DEFAULT_LABEL_MAP,
@@ -33,8 +33,8 @@ from cmsnet_export.data.labelme import (
     strip_instance,
     write_labelme,
 )
-from cmsnet_export.data.sample import SAMPLE_NOTICE, builtin_sample, resolve_data
-from cmsnet_export.data.synth import GENERATOR_VERSION, generate
+from .sample import SAMPLE_NOTICE, builtin_sample, resolve_data
+from .synth import GENERATOR_VERSION, generate
 
 __all__ = [
     "CLASSES",

@@ -21,8 +21,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from cmsnet_export.data.labelme import read_labelme
-from cmsnet_export.errors import DataError
+from ..errors import DataError
+from .labelme import read_labelme
 
 logger = logging.getLogger("cmsnet_export.data")
 

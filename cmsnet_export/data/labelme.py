@@ -24,7 +24,7 @@ from typing import Any, TypeVar
 import cv2
 import numpy as np
 
-from cmsnet_export.errors import DataError
+from ..errors import DataError
 
 #: Class names in class-id order (id 0 … 9); model outputs and metrics use these ids.
 CLASSES: tuple[str, ...] = (

@@ -15,9 +15,9 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from cmsnet_export.data.kamino import KaminoSet, scan_kamino
-from cmsnet_export.data.synth import GENERATOR_VERSION, generate, read_generator_meta
-from cmsnet_export.errors import DataError
+from ..errors import DataError
+from .kamino import KaminoSet, scan_kamino
+from .synth import GENERATOR_VERSION, generate, read_generator_meta
 
 logger = logging.getLogger("cmsnet_export.data")
 
