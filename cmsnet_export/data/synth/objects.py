@@ -104,8 +104,11 @@ def _sprite(
     return its outline polygon and a painter for the canvas, or None when it leaves the frame
     or has no usable outline."""
     height, width = canvas.shape[:2]
-    projected = [(np.stack([x + p[:, 0] * ppm, y - p[:, 1] * ppm], 1), c) for p, c in parts]
-    corners = np.concatenate([p for p, _ in projected])
+    projected = [
+        (np.stack([x + polygon[:, 0] * ppm, y - polygon[:, 1] * ppm], 1), colour)
+        for polygon, colour in parts
+    ]
+    corners = np.concatenate([polygon for polygon, _ in projected])
     x0, y0 = np.floor(corners.min(0)).astype(int) - 1
     x1, y1 = np.ceil(corners.max(0)).astype(int) + 2
     if x0 < 0 or y0 < 0 or x1 > width or y1 > height:

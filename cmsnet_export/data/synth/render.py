@@ -40,6 +40,8 @@ def render_frame(
 
 @dataclass
 class _Road:
+    """The road's outline, which is also its annotation, and where it lies in the frame."""
+
     nearness: np.ndarray  # rows of the outline, from just below the frame to the far end
     far_end: float  # nearness of the far end, just below the horizon
     polygon: np.ndarray  # the annotation: pixels, clipped to the frame and rounded
@@ -64,8 +66,8 @@ class _Noise:
 def _road_outline(geometry: FrameGeometry, rng: np.random.Generator) -> _Road:
     height, width = geometry.height, geometry.width
     far_end = float(np.clip(geometry.world.z_min / rng.uniform(45, 90), 0.02, 0.12))
-    t = np.linspace(0.0, 1.0, 18)
-    nearness = far_end + (1 - far_end) * (1 - t) ** 1.6  # denser at the far end, where it bends
+    along = np.linspace(0.0, 1.0, 18)
+    nearness = far_end + (1 - far_end) * (1 - along) ** 1.6  # denser at the far end, where it bends
     nearness[0] = 1.0 + 2 / height
     left, right = geometry.edge(nearness, -1), geometry.edge(nearness, 1)
     polygon = geometry.strip(nearness, left, right)
