@@ -239,7 +239,7 @@ def write_labelme(
                 "shape_type": "polygon",
             }
         )
-    document = {
+    document: dict[str, Any] = {
         "imagePath": image_name,
         "flags": {},
         "version": LABELME_VERSION,

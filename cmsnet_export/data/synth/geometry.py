@@ -45,7 +45,9 @@ class FrameGeometry:
         wobble = (amplitude[None] * np.sin(z[:, None] / wavelength[None] + phase[None])).sum(axis=1)
         return side * self.world.half_width * (1 + wobble)
 
-    def strip(self, nearness: np.ndarray, inner: np.ndarray, outer: np.ndarray) -> np.ndarray:
+    def strip(
+        self, nearness: np.ndarray, inner: np.ndarray | float, outer: np.ndarray | float
+    ) -> np.ndarray:
         """The polygon (pixels) between two lateral offsets, over the rows of ``nearness``."""
         left = np.stack([self.column(nearness, inner), self.row(nearness)], axis=1)
         right = np.stack([self.column(nearness, outer), self.row(nearness)], axis=1)

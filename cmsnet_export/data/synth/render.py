@@ -95,7 +95,7 @@ def _ground(geometry: FrameGeometry, road: _Road, noise: _Noise) -> np.ndarray:
     world = geometry.world
     off_road = world.seq.terrain == "off-road"
     amp = (0.07, 0.06, 9.0) if off_road else (0.09, 0.1, 14.0)
-    gain = np.ones(noise.shape, np.float32)
+    gain: np.ndarray = np.ones(noise.shape, np.float32)
     rows = road.nearness[road.nearness > road.far_end * 1.05]
     for side in (-1, 1):
         edge = geometry.edge(rows, side)

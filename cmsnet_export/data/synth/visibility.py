@@ -93,7 +93,7 @@ def _dust(
 
 def _rain_streaks(image: np.ndarray, rng: np.random.Generator, scale: float) -> np.ndarray:
     height, width = image.shape[:2]
-    layer = np.zeros((height, width), np.uint8)
+    layer: np.ndarray = np.zeros((height, width), np.uint8)
     count = int(500 * (height * width) / (1208 * 1920)) + 20
     xs = rng.uniform(0, width, count)
     ys = rng.uniform(0, height, count)
