@@ -33,15 +33,16 @@ from cmsnet_export.artefact_metadata import (
 from cmsnet_export.data.kamino import Frame, KaminoSet, normalise_batch
 from cmsnet_export.data.labelme import CLASSES
 from cmsnet_export.errors import RecipeError
+from cmsnet_export.quantization import FrameReader, equalize, select_calibration_frames
+from cmsnet_export.quantization.bias_correction import _conv_delta
+from cmsnet_export.quantization.calibration import (
+    CALIBRATION_METHODS,
+    calibrate_in_chunks,
+    calibrator_options,
+)
 from cmsnet_export.steps import fp16, quantize
 from cmsnet_export.steps.base import StepContext
-from cmsnet_export.steps.bias_correction import _conv_delta
-from cmsnet_export.steps.calibration import (
-    CalibrationConfig,
-    FrameReader,
-    select_calibration_frames,
-)
-from cmsnet_export.steps.equalize import equalize
+from cmsnet_export.steps.quantize import CalibrationConfig
 
 SIZE = (65, 97)
 CONDITIONS = ("day", "evening", "night", "rain")
@@ -343,11 +344,11 @@ def test_calibration_in_chunks_sees_every_frame(tmp_path: Path, dataset: dict, m
             models["logits"],
             [],
             augmented_model_path=str(tmp_path / f"{method}{chunked}.onnx"),
-            calibrate_method=quantize._METHODS[method],
-            extra_options=quantize.calibrator_options(CalibrationConfig(method=method)),
+            calibrate_method=CALIBRATION_METHODS[method],
+            extra_options=calibrator_options(CalibrationConfig(method=method)),
         )
         if chunked:
-            data = quantize.calibrate_in_chunks(calibrator, reader)
+            data = calibrate_in_chunks(calibrator, reader)
         else:
             calibrator.collect_data(reader)
             reader.rewind()

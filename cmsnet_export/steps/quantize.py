@@ -25,10 +25,8 @@ and judged on the same frames reports the frames' luck, not the quantization's c
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import fnmatch
-import io
 import itertools
 import math
 import re
@@ -41,13 +39,7 @@ from typing import Any, Literal
 import numpy as np
 import onnx
 from onnx import numpy_helper
-from onnxruntime.quantization import (
-    CalibrationMethod,
-    QuantFormat,
-    QuantType,
-    create_calibrator,
-    quantize_static,
-)
+from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
 from onnxruntime.quantization import qdq_loss_debug as qdq_debug
 from onnxruntime.quantization.calibrate import save_tensors_data
 from onnxruntime.quantization.quant_utils import DEQUANT_OUTPUT_SUFFIX, QUANT_INPUT_SUFFIX
@@ -59,12 +51,23 @@ from ..artefact_metadata import Calibration, update_metadata
 from ..data.kamino import spread
 from ..errors import RecipeError
 from ..metrics import HEADLINE_CLASSES, ConfusionMatrix, scores
+from ..quantization.bias_correction import (
+    apply_bias_corrections,
+    fake_quantize,
+    measure_bias_corrections,
+)
+from ..quantization.calibration import (
+    CALIBRATION_METHODS,
+    FrameReader,
+    calibrate_in_chunks,
+    range_calibrator,
+    select_calibration_frames,
+    tag_counts,
+)
+from ..quantization.equalize import equalize as cross_layer_equalize
+from ..quantization.float_islands import keep_float_islands
 from ..runtimes import OrtPredictor
 from .base import StepConfig, StepContext, StepResult
-from .bias_correction import apply_bias_corrections, fake_quantize, measure_bias_corrections
-from .calibration import CalibrationConfig, FrameReader, select_calibration_frames, tag_counts
-from .equalize import equalize as cross_layer_equalize
-from .float_islands import keep_float_islands
 
 #: Calibration frames the per-tensor SQNR is measured on, one at a time: a couple of frames rank
 #: tensors as well as many.
@@ -84,11 +87,19 @@ TENSORRT_FLOAT_OPS = frozenset({"Softmax", "ArgMax"})
 DEFAULT_OPS = sorted(set(QLinearOpsRegistry) | set(QDQRegistry))
 #: Node kinds that carry weights (their weight SQNR counts in the sensitivity ranking).
 WEIGHTED_OPS = frozenset({"Conv", "ConvTranspose", "Gemm", "MatMul"})
-_METHODS = {
-    "minmax": CalibrationMethod.MinMax,
-    "entropy": CalibrationMethod.Entropy,
-    "percentile": CalibrationMethod.Percentile,
-}
+
+
+class CalibrationConfig(StepConfig):
+    frames: int = Field(32, ge=1, description="how many calibration frames to use")
+    split: str = Field("train", description="split to draw them from (never the eval split)")
+    stratify: Literal["condition", "none"] = Field(
+        "condition", description="condition: equal share per day/evening/night/rain/dusty/unpaved"
+    )
+    seed: int = 0
+    method: Literal["minmax", "entropy", "percentile"] = "minmax"
+    percentile: float = Field(
+        99.999, gt=0.0, le=100.0, description="kept range for method: percentile"
+    )
 
 
 class AccuracyConfig(StepConfig):
@@ -277,38 +288,6 @@ def write_dynamic_range(amax: dict[str, float], path: Path) -> Path:
     return path
 
 
-def calibrator_options(calibration: CalibrationConfig) -> dict[str, Any]:
-    """Options for onnxruntime's ``create_calibrator``.
-
-    Entropy: 1024 histogram bins for 128 quantized bins, so the KL search can clip down to 1/8
-    of the observed max. TensorRT uses 2048, but onnxruntime's threshold search is pure Python
-    and cost ~0.5 s per tensor at 2048 vs ~0.2 s at 1024 on this CPU (whatever the resolution).
-    """
-    if calibration.method == "entropy":
-        return {"num_bins": 1024, "num_quantized_bins": 128}
-    if calibration.method == "percentile":
-        return {"num_bins": 2048, "percentile": calibration.percentile}
-    return {}
-
-
-#: Frames per ``collect_data`` call. onnxruntime's histogram calibrators (entropy, percentile)
-#: keep every activation of every frame they are given until the call ends: ~0.56 GB per CM3
-#: frame at 483×769, so 32 frames in one call peaked at 17.7 GB RSS. Their collector merges
-#: histograms across calls (min–max merges ranges), so feeding a few frames per call bounds the
-#: memory at the cost of onnxruntime's re-binning when a later chunk widens a range.
-CALIBRATION_CHUNK = 2
-
-
-def calibrate_in_chunks(calibrator: Any, reader: FrameReader) -> Any:
-    """The ranges ``calibrator`` computes from ``reader``'s frames, fed ``CALIBRATION_CHUNK`` at a
-    time (onnxruntime's ``TensorsData``)."""
-    with contextlib.redirect_stdout(io.StringIO()):  # its progress prints, once per call
-        for start in range(0, len(reader), CALIBRATION_CHUNK):
-            calibrator.collect_data(reader.subset(start, start + CALIBRATION_CHUNK))
-        reader.rewind()
-        return calibrator.compute_data()
-
-
 def tensor_amax(
     model_path: Path,
     reader: FrameReader,
@@ -316,13 +295,8 @@ def tensor_amax(
     workdir: Path,
 ) -> dict[str, float]:
     """max(|min|, |max|) of every float tensor of ``model_path`` over the reader's frames."""
-    calibrator = create_calibrator(
-        model_path,
-        [],  # every node's tensors: TensorRT wants a range for each one
-        augmented_model_path=str(workdir / "trt_augmented.onnx"),
-        calibrate_method=_METHODS[calibration.method],
-        extra_options=calibrator_options(calibration),
-    )
+    # every node's tensors ([]): TensorRT wants a range for each one
+    calibrator = range_calibrator(model_path, [], workdir / "trt_augmented.onnx", calibration)
     data = calibrate_in_chunks(calibrator, reader)
     amax = {}
     for name, td in data.data.items():
@@ -734,12 +708,11 @@ class _Run:
         quantized bins) can only ever return the full min–max range. Every fallback round then
         reuses the file.
         """
-        calibrator = create_calibrator(
+        calibrator = range_calibrator(
             source,
             self.settings.op_types,
-            augmented_model_path=str(self.tmp / "calibration_augmented.onnx"),
-            calibrate_method=_METHODS[self.config.calibration.method],
-            extra_options=calibrator_options(self.config.calibration),
+            self.tmp / "calibration_augmented.onnx",
+            self.config.calibration,
         )
         save_tensors_data(calibrate_in_chunks(calibrator, self.reader), self.ranges)
 
@@ -764,7 +737,7 @@ class _Run:
             activation_type=self.settings.activation_type,
             weight_type=self.settings.weight_type,
             nodes_to_exclude=list(excluded),
-            calibrate_method=_METHODS[self.config.calibration.method],
+            calibrate_method=CALIBRATION_METHODS[self.config.calibration.method],
             extra_options=self.settings.extra_options,
             calibration_cache_path=str(self.ranges),  # measured by calibrate()
         )

@@ -1,46 +1,38 @@
-"""Calibration frames for static quantization: which frames, and how they reach ONNX Runtime.
+"""Calibration for static quantization: which frames, how they reach ONNX Runtime, the ranges.
 
 Calibration sets the int8 ranges of every activation, so the frames must look like what the
 network will see in the field (every condition, not 32 sunny frames) and must never be frames the
 accuracy is later measured on, or the reported int8 drop is optimistic. Selection is therefore
 stratified over the Kamino tags, seeded, and refused outright when it would touch the eval frames.
+The ranges are then measured a couple of frames at a time, which bounds onnxruntime's memory.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import random
 from collections import Counter
 from collections.abc import Sequence
-from typing import Literal
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import onnx
-from onnxruntime.quantization import CalibrationDataReader
-from pydantic import Field
+from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, create_calibrator
 
 from ..artefact_metadata import InputSpec, prepare_input
 from ..data.kamino import Frame
 from ..errors import RecipeError
-from .base import StepConfig
+
+if TYPE_CHECKING:  # the recipe's schema lives with the step; the step imports this module
+    from ..steps.quantize import CalibrationConfig
 
 #: The tags calibration is balanced over (conditions, then the rarer appearance tags).
 STRATA: tuple[str, ...] = ("day", "evening", "night", "rain", "dusty", "unpaved")
 #: Stratum of frames that carry none of :data:`STRATA` (e.g. paved/off-road frames of an
 #: unknown condition), so they can still be drawn rather than silently never used.
 OTHER = "other"
-
-
-class CalibrationConfig(StepConfig):
-    frames: int = Field(32, ge=1, description="how many calibration frames to use")
-    split: str = Field("train", description="split to draw them from (never the eval split)")
-    stratify: Literal["condition", "none"] = Field(
-        "condition", description="condition: equal share per day/evening/night/rain/dusty/unpaved"
-    )
-    seed: int = 0
-    method: Literal["minmax", "entropy", "percentile"] = "minmax"
-    percentile: float = Field(
-        99.999, gt=0.0, le=100.0, description="kept range for method: percentile"
-    )
 
 
 def _key(frame: Frame) -> str:
@@ -202,3 +194,59 @@ def _shape(value: onnx.ValueInfoProto) -> list[onnx.TensorShapeProto.Dimension]:
     if len(dims) != 4:
         raise RecipeError(f"graph input {value.name!r} is not 4-D (NCHW or NHWC images)")
     return dims
+
+
+# ------------------------------------------------------------------ measuring the ranges
+
+#: The recipe's calibration methods, as onnxruntime names them.
+CALIBRATION_METHODS = {
+    "minmax": CalibrationMethod.MinMax,
+    "entropy": CalibrationMethod.Entropy,
+    "percentile": CalibrationMethod.Percentile,
+}
+
+
+def calibrator_options(calibration: CalibrationConfig) -> dict[str, Any]:
+    """Options for onnxruntime's ``create_calibrator``.
+
+    Entropy: 1024 histogram bins for 128 quantized bins, so the KL search can clip down to 1/8
+    of the observed max. TensorRT uses 2048, but onnxruntime's threshold search is pure Python
+    and cost ~0.5 s per tensor at 2048 vs ~0.2 s at 1024 on this CPU (whatever the resolution).
+    """
+    if calibration.method == "entropy":
+        return {"num_bins": 1024, "num_quantized_bins": 128}
+    if calibration.method == "percentile":
+        return {"num_bins": 2048, "percentile": calibration.percentile}
+    return {}
+
+
+def range_calibrator(
+    model_path: Path, op_types: list[str], augmented_path: Path, calibration: CalibrationConfig
+) -> Any:
+    """onnxruntime's calibrator for ``calibration.method`` over ``op_types``' tensors (``[]``:
+    every node's), with the histogram size :func:`calibrator_options` chooses."""
+    return create_calibrator(
+        model_path,
+        op_types,
+        augmented_model_path=str(augmented_path),
+        calibrate_method=CALIBRATION_METHODS[calibration.method],
+        extra_options=calibrator_options(calibration),
+    )
+
+
+#: Frames per ``collect_data`` call. onnxruntime's histogram calibrators (entropy, percentile)
+#: keep every activation of every frame they are given until the call ends: ~0.56 GB per CM3
+#: frame at 483×769, so 32 frames in one call peaked at 17.7 GB RSS. Their collector merges
+#: histograms across calls (min–max merges ranges), so feeding a few frames per call bounds the
+#: memory at the cost of onnxruntime's re-binning when a later chunk widens a range.
+CALIBRATION_CHUNK = 2
+
+
+def calibrate_in_chunks(calibrator: Any, reader: FrameReader) -> Any:
+    """The ranges ``calibrator`` computes from ``reader``'s frames, fed ``CALIBRATION_CHUNK`` at a
+    time (onnxruntime's ``TensorsData``)."""
+    with contextlib.redirect_stdout(io.StringIO()):  # its progress prints, once per call
+        for start in range(0, len(reader), CALIBRATION_CHUNK):
+            calibrator.collect_data(reader.subset(start, start + CALIBRATION_CHUNK))
+        reader.rewind()
+        return calibrator.compute_data()
