@@ -40,6 +40,7 @@ from cmsnet_export.quantization.calibration import (
     calibrate_in_chunks,
     calibrator_options,
 )
+from cmsnet_export.quantization.presets import resolve_preset
 from cmsnet_export.steps import fp16, quantize
 from cmsnet_export.steps.base import StepContext
 from cmsnet_export.steps.quantize import CalibrationConfig
@@ -218,7 +219,7 @@ def test_config_and_order_errors(tmp_path: Path, dataset: dict) -> None:
     with pytest.raises(RecipeError, match="quantize must come after export"):
         quantize.apply(quantize.QuantizeConfig(), ctx)
     with pytest.raises(RecipeError, match="opset"):
-        quantize.settings_for(quantize.QuantizeConfig(target="tensorrt"), opset=12)
+        resolve_preset(quantize.QuantizeConfig(target="tensorrt"), opset=12)
 
 
 # ------------------------------------------------------------------ presets

@@ -4,15 +4,7 @@ The float graph is pre-processed (shape inference, basic fusions), optionally eq
 and bias-corrected, calibrated once on stratified train frames, then quantized in QDQ format.
 QDQ rather than QOperator because every consumer reads it: onnxruntime fuses it into int8
 kernels, TensorRT and OpenVINO take explicit Q/DQ as their quantization recipe. What the targets
-need differs, hence presets:
-
-- ``onnxruntime``: int8 weights stored as int8 initializers (the file shrinks ~4×), per-channel,
-  onnxruntime's own defaults otherwise (asymmetric activations).
-- ``tensorrt``: symmetric int8 activations and weights (TensorRT rejects non-zero zero points),
-  one Q→DQ pair per consumer, weights kept in float behind their own Q→DQ pair, float biases,
-  Q/DQ on the residual Add inputs, nothing quantized at the Softmax/ArgMax, opset ≥ 13
-  (per-channel DQ needs the ``axis`` attribute).
-- ``openvino``: QDQ with symmetric int8 weights (what its int8 kernels use).
+need differs, hence presets (``quantization.presets``): onnxruntime, tensorrt, openvino.
 
 The int8 graph is always scored against the float ONNX graph (not the PyTorch reference: the
 question is what quantization itself cost). With ``accuracy`` set, while the budget is missed on
@@ -32,7 +24,7 @@ import math
 import re
 import shutil
 import struct
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -43,7 +35,6 @@ from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
 from onnxruntime.quantization import qdq_loss_debug as qdq_debug
 from onnxruntime.quantization.calibrate import save_tensors_data
 from onnxruntime.quantization.quant_utils import DEQUANT_OUTPUT_SUFFIX, QUANT_INPUT_SUFFIX
-from onnxruntime.quantization.registry import QDQRegistry, QLinearOpsRegistry
 from onnxruntime.quantization.shape_inference import quant_pre_process
 from pydantic import Field, field_validator, model_validator
 
@@ -66,6 +57,7 @@ from ..quantization.calibration import (
 )
 from ..quantization.equalize import equalize as cross_layer_equalize
 from ..quantization.float_islands import keep_float_islands
+from ..quantization.presets import TargetPreset, resolve_preset
 from ..runtimes import OrtPredictor
 from .base import StepConfig, StepContext, StepResult
 
@@ -80,11 +72,6 @@ SQNR_GROUPS = 4
 #: here loudly instead of silently saving nothing).
 _SAVED = qdq_debug._TENSOR_SAVE_POSTFIX
 _QDQ_SUFFIXES = (QUANT_INPUT_SUFFIX, qdq_debug._POST_QDQ_POSTFIX1, DEQUANT_OUTPUT_SUFFIX)
-#: Ops never quantized for TensorRT: its QDQ Softmax must be symmetric (onnxruntime's is not)
-#: and ArgMax outputs indices; both stay in float/int.
-TENSORRT_FLOAT_OPS = frozenset({"Softmax", "ArgMax"})
-#: onnxruntime's registered QDQ/QLinear ops: what ``quantize_static`` quantizes by default.
-DEFAULT_OPS = sorted(set(QLinearOpsRegistry) | set(QDQRegistry))
 #: Node kinds that carry weights (their weight SQNR counts in the sensitivity ranking).
 WEIGHTED_OPS = frozenset({"Conv", "ConvTranspose", "Gemm", "MatMul"})
 
@@ -172,62 +159,6 @@ class QuantizeConfig(StepConfig):
             if self.activation_symmetric is False or self.weight_symmetric is False:
                 raise ValueError("target tensorrt needs symmetric quantization (zero points 0)")
         return self
-
-
-@dataclass
-class Settings:
-    """What a preset resolves to: the arguments handed to ``quantize_static``."""
-
-    op_types: list[str]
-    activation_type: QuantType
-    weight_type: QuantType
-    activation_symmetric: bool
-    weight_symmetric: bool
-    extra_options: dict[str, Any] = field(default_factory=dict)
-    float_stem: bool = False
-
-
-def settings_for(config: QuantizeConfig, opset: int) -> Settings:
-    """Resolve the target preset plus the explicit overrides."""
-    act = QuantType.QInt8 if config.activation_type == "int8" else QuantType.QUInt8  # None: uint8
-    if config.target == "tensorrt":
-        if opset < 13:
-            raise RecipeError(
-                f"quantize target tensorrt needs opset ≥ 13 (per-channel QDQ), the graph is "
-                f"opset {opset}: export with opset 13 or later"
-            )
-        return Settings(
-            op_types=[op for op in DEFAULT_OPS if op not in TENSORRT_FLOAT_OPS],
-            activation_type=QuantType.QInt8,
-            weight_type=QuantType.QInt8,
-            activation_symmetric=True,
-            weight_symmetric=True,
-            extra_options={
-                "ActivationSymmetric": True,
-                "WeightSymmetric": True,
-                "DedicatedQDQPair": True,
-                "AddQDQPairToWeight": True,
-                # TensorRT wants float biases (it folds them itself), not int32 behind a DQ
-                "QuantizeBias": False,
-                "QDQOpTypePerChannelSupportToAxis": {"Conv": 0, "ConvTranspose": 1},
-            },
-            float_stem=bool(config.float_stem),
-        )
-    act_sym = (
-        bool(config.activation_symmetric) if config.activation_symmetric is not None else False
-    )
-    weight_sym = config.weight_symmetric if config.weight_symmetric is not None else True
-    return Settings(
-        op_types=list(DEFAULT_OPS),
-        activation_type=act,
-        weight_type=QuantType.QInt8,
-        activation_symmetric=act_sym,
-        weight_symmetric=weight_sym,
-        extra_options={"ActivationSymmetric": act_sym, "WeightSymmetric": weight_sym},
-        float_stem=(
-            config.float_stem if config.float_stem is not None else config.target == "onnxruntime"
-        ),
-    )
 
 
 # ------------------------------------------------------------------ TensorRT calibration cache
@@ -691,7 +622,7 @@ class _Run:
     model: onnx.ModelProto  # pre-processed (+ equalized) float graph
     corrections: dict[str, np.ndarray]
     reader: FrameReader
-    settings: Settings
+    preset: TargetPreset
     config: QuantizeConfig
     tmp: Path
     out: Path
@@ -710,7 +641,7 @@ class _Run:
         """
         calibrator = range_calibrator(
             source,
-            self.settings.op_types,
+            self.preset.op_types,
             self.tmp / "calibration_augmented.onnx",
             self.config.calibration,
         )
@@ -732,13 +663,13 @@ class _Run:
             str(self.out),
             self.reader,
             quant_format=QuantFormat.QDQ,
-            op_types_to_quantize=self.settings.op_types,
+            op_types_to_quantize=self.preset.op_types,
             per_channel=self.config.per_channel,
-            activation_type=self.settings.activation_type,
-            weight_type=self.settings.weight_type,
+            activation_type=self.preset.activation_type,
+            weight_type=self.preset.weight_type,
             nodes_to_exclude=list(excluded),
             calibrate_method=CALIBRATION_METHODS[self.config.calibration.method],
-            extra_options=self.settings.extra_options,
+            extra_options=self.preset.extra_options,
             calibration_cache_path=str(self.ranges),  # measured by calibrate()
         )
         self.reader.rewind()
@@ -766,7 +697,7 @@ def apply(config: QuantizeConfig, ctx: StepContext) -> StepResult:
 
 def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) -> StepResult:
     checks: dict[str, Any] = {"target": config.target}
-    settings = settings_for(config, _opset(onnx.load(str(source), load_external_data=False)))
+    preset = resolve_preset(config, _opset(onnx.load(str(source), load_external_data=False)))
 
     # 1. calibration and fitting frames (selected before any heavy work: a bad split fails fast)
     all_frames = ctx.data.frames if ctx.data is not None else []
@@ -809,12 +740,10 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
             f"quantize.exclude: {', '.join(map(repr, unused))} match(es) no node of the graph "
             f"(node names look like {node_names[0]!r})"
         )
-    stem = [n for n in stem_convs(model) if n not in user_excluded] if settings.float_stem else []
+    stem = [n for n in stem_convs(model) if n not in user_excluded] if preset.float_stem else []
     user_excluded += stem
     quantized_nodes = [
-        n
-        for n in model.graph.node
-        if n.op_type in settings.op_types and n.name not in user_excluded
+        n for n in model.graph.node if n.op_type in preset.op_types and n.name not in user_excluded
     ]
     corrections: dict[str, np.ndarray] = {}
     if config.bias_correction:
@@ -824,7 +753,7 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
             reader,
             [n.name for n in quantized_nodes if n.op_type == "Conv"],
             per_channel=config.per_channel,
-            symmetric=settings.weight_symmetric,
+            symmetric=preset.weight_symmetric,
             threads=ctx.threads,
         )
         shifts = [float(np.abs(v).max()) for v in corrections.values()]
@@ -835,7 +764,7 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
         }
 
     out = ctx.workdir / "model.int8.onnx"
-    run = _Run(model, corrections, reader, settings, config, tmp, out)
+    run = _Run(model, corrections, reader, preset, config, tmp, out)
     ctx.log(
         f"quantize: {config.calibration.method} calibration on {len(calib_frames)} frame(s), "
         "then int8 QDQ"
@@ -847,7 +776,7 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
         f"quantize: SQNR of every quantized tensor on {min(SQNR_FRAMES, len(calib_frames))} frame(s)"
     )
     act = activation_sqnr(float_input, out, reader, tmp, SQNR_FRAMES)
-    wts = weight_sqnr(model, quantized_nodes, config.per_channel, settings.weight_symmetric)
+    wts = weight_sqnr(model, quantized_nodes, config.per_channel, preset.weight_symmetric)
     rows: list[dict[str, Any]] = [{"tensor": k, "kind": "activation", **v} for k, v in act.items()]
     worst = sorted(
         rows + [{"tensor": k, "kind": "weight", "sqnr_db": v} for k, v in wts.items()],
@@ -937,7 +866,7 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
 
     ctx.onnx_path = out
     ctx.precision = "int8"
-    ctx.notes.extend(_notes(config, settings, out, float_onnx, checks))
+    ctx.notes.extend(_notes(config, preset, out, float_onnx, checks))
     kept = len(excluded)
     summary = (
         f"int8 QDQ for {config.target} ({config.calibration.method} calibration on "
@@ -1163,7 +1092,11 @@ def _trtexec_shapes(model_path: Path) -> str:
 
 
 def _notes(
-    config: QuantizeConfig, settings: Settings, out: Path, float_onnx: Path, checks: dict[str, Any]
+    config: QuantizeConfig,
+    preset: TargetPreset,
+    out: Path,
+    float_onnx: Path,
+    checks: dict[str, Any],
 ) -> list[str]:
     notes = [
         f"int8 ({config.target} preset): {out.name} is a QDQ graph calibrated with "
@@ -1191,8 +1124,8 @@ def _notes(
     if config.target == "openvino":
         notes.append("OpenVINO reads the QDQ graph directly: ov.convert_model('model.int8.onnx').")
     if config.target != "tensorrt":
-        kind = "int8" if settings.activation_type == QuantType.QInt8 else "uint8"
-        sym = "symmetric" if settings.activation_symmetric else "asymmetric"
+        kind = "int8" if preset.activation_type == QuantType.QInt8 else "uint8"
+        sym = "symmetric" if preset.activation_symmetric else "asymmetric"
         notes.append(
             f"activations: {sym} {kind}, weights: int8 (per-channel: {config.per_channel})."
         )

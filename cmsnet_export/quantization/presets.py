@@ -1,0 +1,85 @@
+"""Target presets: what each runtime needs of an int8 QDQ graph, as ``quantize_static`` arguments.
+
+- ``onnxruntime``: int8 weights stored as int8 initializers (the file shrinks ~4×), per-channel,
+  onnxruntime's own defaults otherwise (asymmetric activations).
+- ``tensorrt``: symmetric int8 activations and weights (TensorRT rejects non-zero zero points),
+  one Q→DQ pair per consumer, weights kept in float behind their own Q→DQ pair, float biases,
+  Q/DQ on the residual Add inputs, nothing quantized at the Softmax/ArgMax, opset ≥ 13
+  (per-channel DQ needs the ``axis`` attribute).
+- ``openvino``: QDQ with symmetric int8 weights (what its int8 kernels use).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+from onnxruntime.quantization import QuantType
+from onnxruntime.quantization.registry import QDQRegistry, QLinearOpsRegistry
+
+from ..errors import RecipeError
+
+if TYPE_CHECKING:  # the recipe's schema lives with the step; the step imports this module
+    from ..steps.quantize import QuantizeConfig
+
+#: Ops never quantized for TensorRT: its QDQ Softmax must be symmetric (onnxruntime's is not)
+#: and ArgMax outputs indices; both stay in float/int.
+TENSORRT_FLOAT_OPS = frozenset({"Softmax", "ArgMax"})
+#: onnxruntime's registered QDQ/QLinear ops: what ``quantize_static`` quantizes by default.
+DEFAULT_OPS = sorted(set(QLinearOpsRegistry) | set(QDQRegistry))
+
+
+@dataclass
+class TargetPreset:
+    """What a preset resolves to: the arguments handed to ``quantize_static``."""
+
+    op_types: list[str]
+    activation_type: QuantType
+    weight_type: QuantType
+    activation_symmetric: bool
+    weight_symmetric: bool
+    extra_options: dict[str, Any] = field(default_factory=dict)
+    float_stem: bool = False
+
+
+def resolve_preset(config: QuantizeConfig, opset: int) -> TargetPreset:
+    """Resolve the target preset plus the explicit overrides."""
+    act = QuantType.QInt8 if config.activation_type == "int8" else QuantType.QUInt8  # None: uint8
+    if config.target == "tensorrt":
+        if opset < 13:
+            raise RecipeError(
+                f"quantize target tensorrt needs opset ≥ 13 (per-channel QDQ), the graph is "
+                f"opset {opset}: export with opset 13 or later"
+            )
+        return TargetPreset(
+            op_types=[op for op in DEFAULT_OPS if op not in TENSORRT_FLOAT_OPS],
+            activation_type=QuantType.QInt8,
+            weight_type=QuantType.QInt8,
+            activation_symmetric=True,
+            weight_symmetric=True,
+            extra_options={
+                "ActivationSymmetric": True,
+                "WeightSymmetric": True,
+                "DedicatedQDQPair": True,
+                "AddQDQPairToWeight": True,
+                # TensorRT wants float biases (it folds them itself), not int32 behind a DQ
+                "QuantizeBias": False,
+                "QDQOpTypePerChannelSupportToAxis": {"Conv": 0, "ConvTranspose": 1},
+            },
+            float_stem=bool(config.float_stem),
+        )
+    act_sym = (
+        bool(config.activation_symmetric) if config.activation_symmetric is not None else False
+    )
+    weight_sym = config.weight_symmetric if config.weight_symmetric is not None else True
+    return TargetPreset(
+        op_types=list(DEFAULT_OPS),
+        activation_type=act,
+        weight_type=QuantType.QInt8,
+        activation_symmetric=act_sym,
+        weight_symmetric=weight_sym,
+        extra_options={"ActivationSymmetric": act_sym, "WeightSymmetric": weight_sym},
+        float_stem=(
+            config.float_stem if config.float_stem is not None else config.target == "onnxruntime"
+        ),
+    )
