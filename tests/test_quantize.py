@@ -41,6 +41,7 @@ from cmsnet_export.quantization.calibration import (
     calibrator_options,
 )
 from cmsnet_export.quantization.presets import resolve_preset
+from cmsnet_export.quantization.tensorrt import read_tensorrt_cache, write_tensorrt_cache
 from cmsnet_export.steps import fp16, quantize
 from cmsnet_export.steps.base import StepContext
 from cmsnet_export.steps.quantize import CalibrationConfig
@@ -319,7 +320,7 @@ def test_tensorrt_preset_symmetric_and_calibration_cache(
 
     cache = ctx.extra_files["calibration.cache"]
     assert cache.read_text().splitlines()[0] == "TRT-8601-EntropyCalibration2"
-    parsed = quantize.read_tensorrt_cache(cache)
+    parsed = read_tensorrt_cache(cache)
     used = {
         name: float(value)
         for name, value in (
@@ -392,13 +393,13 @@ def test_sqnr_in_groups_equals_all_at_once(
 
 
 def test_tensorrt_cache_format(tmp_path: Path) -> None:
-    path = quantize.write_tensorrt_cache(
+    path = write_tensorrt_cache(
         {"input:0": 1.0, "x": 127.0 / 128.0}, tmp_path / "c.cache", "10.14.1"
     )
     lines = path.read_text().splitlines()
     assert lines[0] == "TRT-101401-EntropyCalibration2"
     assert "input:0: 3c010204" in lines  # float32 bits of 1/127, big-endian hex
-    assert quantize.read_tensorrt_cache(path) == pytest.approx({"input:0": 1.0, "x": 127 / 128})
+    assert read_tensorrt_cache(path) == pytest.approx({"input:0": 1.0, "x": 127 / 128})
 
 
 # ------------------------------------------------------------------ accuracy budget
