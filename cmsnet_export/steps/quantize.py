@@ -18,7 +18,6 @@ and judged on the same frames reports the frames' luck, not the quantization's c
 from __future__ import annotations
 
 import copy
-import fnmatch
 import itertools
 import math
 import re
@@ -57,6 +56,14 @@ from ..quantization.calibration import (
 from ..quantization.equalize import equalize as cross_layer_equalize
 from ..quantization.float_islands import keep_float_islands
 from ..quantization.presets import TargetPreset, resolve_preset
+from ..quantization.qdq_graph import (
+    drop_unused_opsets,
+    initializers,
+    match_nodes,
+    opset_version,
+    qdq_summary,
+    stem_convs,
+)
 from ..quantization.tensorrt import (
     tensor_amax,
     trtexec_shapes,
@@ -166,95 +173,6 @@ class QuantizeConfig(StepConfig):
         return self
 
 
-# ------------------------------------------------------------------ graph facts
-
-
-def _opset(model: onnx.ModelProto) -> int:
-    return next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), 0)
-
-
-def _inits(model: onnx.ModelProto) -> dict[str, onnx.TensorProto]:
-    return {i.name: i for i in model.graph.initializer}
-
-
-def qdq_summary(model: onnx.ModelProto) -> dict[str, Any]:
-    """Scales and zero points of a QDQ graph, split into activations, weights and biases."""
-    inits = _inits(model)
-    producers = {o: n for n in model.graph.node for o in n.output}
-    groups: dict[str, dict[str, list]] = {
-        k: {"scales": [], "zero_points": []} for k in ("activations", "weights", "biases")
-    }
-    seen: set[tuple[str, str]] = set()
-    for node in model.graph.node:
-        if node.op_type not in ("QuantizeLinear", "DequantizeLinear"):
-            continue
-        src = node.input[0]
-        if (
-            node.op_type == "DequantizeLinear"
-            and src in producers
-            and (producers[src].op_type == "QuantizeLinear")
-        ):
-            continue  # the Q of this pair already counted the tensor
-        if src in inits:
-            dtype = inits[src].data_type
-            kind = "biases" if dtype == onnx.TensorProto.INT32 else "weights"
-            if node.op_type == "QuantizeLinear" and ("bias" in src.lower()):
-                kind = "biases"
-        else:
-            kind = "activations"
-        key = (node.input[1], node.input[2] if len(node.input) > 2 else "")
-        if key in seen:
-            continue
-        seen.add(key)
-        scale = numpy_helper.to_array(inits[node.input[1]]) if node.input[1] in inits else None
-        zp = (
-            numpy_helper.to_array(inits[node.input[2]])
-            if len(node.input) > 2 and node.input[2] in inits
-            else np.zeros(1, dtype=np.int8)
-        )
-        if scale is not None:
-            groups[kind]["scales"].extend(np.asarray(scale, dtype=np.float64).reshape(-1).tolist())
-            groups[kind]["zero_points"].extend(np.asarray(zp).reshape(-1).tolist())
-    out: dict[str, Any] = {}
-    for kind, g in groups.items():
-        s = np.asarray(g["scales"])
-        out[kind] = {
-            "count": int(s.size),
-            "scale_min": float(s.min()) if s.size else None,
-            "scale_median": float(np.median(s)) if s.size else None,
-            "scale_max": float(s.max()) if s.size else None,
-            "zero_points_all_zero": bool(all(z == 0 for z in g["zero_points"])),
-        }
-    return out
-
-
-def stem_convs(model: onnx.ModelProto, max_channels: int = 4) -> list[str]:
-    """Convs that read at most ``max_channels`` channels: the stem on the RGB image."""
-    inits = _inits(model)
-    return [
-        n.name
-        for n in model.graph.node
-        if n.op_type == "Conv"
-        and len(n.input) > 1
-        and n.input[1] in inits
-        and len(inits[n.input[1]].dims) == 4
-        and inits[n.input[1]].dims[1] <= max_channels
-        and all(a.name != "group" or a.i == 1 for a in n.attribute)
-    ]
-
-
-def _matches(patterns: list[str], names: list[str]) -> tuple[list[str], list[str]]:
-    """(node names matched by any pattern, patterns that matched nothing)."""
-    matched: list[str] = []
-    unused: list[str] = []
-    for pattern in patterns:
-        hits = [n for n in names if n == pattern or fnmatch.fnmatchcase(n, pattern)]
-        if not hits:
-            unused.append(pattern)
-        matched.extend(h for h in hits if h not in matched)
-    return matched, unused
-
-
 # ------------------------------------------------------------------ sensitivity
 
 
@@ -274,7 +192,7 @@ def _folded_activations(
     (a meaningless ~3 dB), so the activation is applied to the pre-QDQ value first.
     """
     kept = {n.name for n in qdq_model.graph.node}
-    inits = _inits(float_model)
+    inits = initializers(float_model)
 
     def const(name: str, default: float) -> float:
         if name and name in inits:
@@ -395,7 +313,7 @@ def weight_sqnr(
     model: onnx.ModelProto, nodes: list[onnx.NodeProto], per_channel: bool, symmetric: bool
 ) -> dict[str, float]:
     """SQNR (dB) of each weighted node's int8-rounded weight, keyed by the weight's name."""
-    inits = _inits(model)
+    inits = initializers(model)
     out = {}
     for node in nodes:
         if node.op_type not in WEIGHTED_OPS or len(node.input) < 2 or node.input[1] not in inits:
@@ -627,7 +545,7 @@ def apply(config: QuantizeConfig, ctx: StepContext) -> StepResult:
 
 def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) -> StepResult:
     checks: dict[str, Any] = {"target": config.target}
-    preset = resolve_preset(config, _opset(onnx.load(str(source), load_external_data=False)))
+    preset = resolve_preset(config, opset_version(onnx.load(str(source), load_external_data=False)))
 
     # 1. calibration and fitting frames (selected before any heavy work: a bad split fails fast)
     all_frames = ctx.data.frames if ctx.data is not None else []
@@ -664,7 +582,7 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
         model, report = cross_layer_equalize(model)
         checks["equalization"] = {k: v for k, v in report.to_dict().items() if k != "details"}
     node_names = [n.name for n in model.graph.node]
-    user_excluded, unused = _matches(config.exclude, node_names)
+    user_excluded, unused = match_nodes(config.exclude, node_names)
     if unused:
         raise RecipeError(
             f"quantize.exclude: {', '.join(map(repr, unused))} match(es) no node of the graph "
@@ -738,7 +656,7 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
         [
             {
                 "pattern": p,
-                "nodes": _matches([p], node_names)[0],
+                "nodes": match_nodes([p], node_names)[0],
                 "reason": "listed in quantize.exclude",
             }
             for p in config.exclude
@@ -760,7 +678,7 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
         ]
     )
     int8_model = onnx.load(str(out))
-    _drop_unused_opsets(int8_model)
+    drop_unused_opsets(int8_model)
     update_metadata(
         int8_model,
         precision="int8",
@@ -1044,20 +962,6 @@ def _notes(
             f"activations: {sym} {kind}, weights: int8 (per-channel: {config.per_channel})."
         )
     return notes
-
-
-def _drop_unused_opsets(model: onnx.ModelProto) -> None:
-    """Keep only the opset imports the graph uses.
-
-    ``quant_pre_process`` saves through onnxruntime, which declares every domain it knows
-    (com.microsoft, nchwc, aten…); consumers such as TensorRT need not see domains no node uses.
-    """
-    used = {n.domain or "" for n in model.graph.node}
-    keep = [
-        o for o in model.opset_import if (o.domain or "") in used or o.domain in ("", "ai.onnx")
-    ]
-    del model.opset_import[:]
-    model.opset_import.extend(keep)
 
 
 def _r(value: float | None) -> float | None:
