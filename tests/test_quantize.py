@@ -33,7 +33,12 @@ from cmsnet_export.artefact_metadata import (
 from cmsnet_export.data.kamino import Frame, KaminoSet, normalise_batch
 from cmsnet_export.data.labelme import CLASSES
 from cmsnet_export.errors import RecipeError
-from cmsnet_export.quantization import FrameReader, equalize, select_calibration_frames
+from cmsnet_export.quantization import (
+    FrameReader,
+    equalize,
+    select_calibration_frames,
+    sensitivity,
+)
 from cmsnet_export.quantization.bias_correction import _conv_delta
 from cmsnet_export.quantization.calibration import (
     CALIBRATION_METHODS,
@@ -377,10 +382,10 @@ def test_sqnr_in_groups_equals_all_at_once(
     reader = FrameReader(str(models["logits"]), images)
 
     def sqnr(groups: int) -> dict:
-        monkeypatch.setattr(quantize, "SQNR_GROUPS", groups)
+        monkeypatch.setattr(sensitivity, "SQNR_GROUPS", groups)
         work = tmp_path / f"sqnr{groups}"
         work.mkdir()
-        result = quantize.activation_sqnr(models["logits"], ctx.onnx_path, reader, work, 2)
+        result = sensitivity.activation_sqnr(models["logits"], ctx.onnx_path, reader, work, 2)
         assert not list(work.iterdir())  # its augmented graphs are removed
         return result
 
