@@ -25,8 +25,7 @@ from typing import Any, Literal
 
 import numpy as np
 import onnx
-from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
-from onnxruntime.quantization.calibrate import save_tensors_data
+from onnxruntime.quantization import QuantType
 from onnxruntime.quantization.shape_inference import quant_pre_process
 from pydantic import Field, field_validator, model_validator
 
@@ -35,19 +34,14 @@ from ..data.kamino import spread
 from ..errors import RecipeError
 from ..metrics import HEADLINE_CLASSES, ConfusionMatrix, scores
 from ..quantization.bias_correction import (
-    apply_bias_corrections,
     measure_bias_corrections,
 )
 from ..quantization.calibration import (
-    CALIBRATION_METHODS,
     FrameReader,
-    calibrate_in_chunks,
-    range_calibrator,
     select_calibration_frames,
     tag_counts,
 )
 from ..quantization.equalize import equalize as cross_layer_equalize
-from ..quantization.float_islands import keep_float_islands
 from ..quantization.presets import TargetPreset, resolve_preset
 from ..quantization.qdq_graph import (
     drop_unused_opsets,
@@ -56,6 +50,7 @@ from ..quantization.qdq_graph import (
     qdq_summary,
     stem_convs,
 )
+from ..quantization.quantizer import QdqQuantizer
 from ..quantization.sensitivity import (
     SQNR_FRAMES,
     activation_sqnr,
@@ -255,71 +250,6 @@ def _drop_pp(reference: Any, candidate: Any) -> float:
 # ------------------------------------------------------------------ the step
 
 
-@dataclass
-class _Run:
-    """Everything one quantization attempt needs, so the fallback loop can repeat it."""
-
-    model: onnx.ModelProto  # pre-processed (+ equalized) float graph
-    corrections: dict[str, np.ndarray]
-    reader: FrameReader
-    preset: TargetPreset
-    config: QuantizeConfig
-    tmp: Path
-    out: Path
-
-    @property
-    def ranges(self) -> Path:
-        return self.tmp / "ranges.json"
-
-    def calibrate(self, source: Path) -> None:
-        """Measure the activation ranges once, in onnxruntime's JSON calibration cache.
-
-        Done here rather than inside ``quantize_static`` because ``quantize_static`` passes no
-        histogram size to its calibrators, and onnxruntime's entropy default (128 bins for 128
-        quantized bins) can only ever return the full min–max range. Every fallback round then
-        reuses the file.
-        """
-        calibrator = range_calibrator(
-            source,
-            self.preset.op_types,
-            self.tmp / "calibration_augmented.onnx",
-            self.config.calibration,
-        )
-        save_tensors_data(calibrate_in_chunks(calibrator, self.reader), self.ranges)
-
-    def quantize(self, excluded: list[str]) -> Path:
-        source = self.tmp / "float_input.onnx"
-        model = (
-            apply_bias_corrections(self.model, self.corrections, skip=excluded)
-            if self.corrections
-            else self.model
-        )
-        onnx.save(model, str(source))
-        if not self.ranges.exists():
-            self.calibrate(source)
-        self.reader.rewind()
-        quantize_static(
-            str(source),
-            str(self.out),
-            self.reader,
-            quant_format=QuantFormat.QDQ,
-            op_types_to_quantize=self.preset.op_types,
-            per_channel=self.config.per_channel,
-            activation_type=self.preset.activation_type,
-            weight_type=self.preset.weight_type,
-            nodes_to_exclude=list(excluded),
-            calibrate_method=CALIBRATION_METHODS[self.config.calibration.method],
-            extra_options=self.preset.extra_options,
-            calibration_cache_path=str(self.ranges),  # measured by calibrate()
-        )
-        self.reader.rewind()
-        if self.config.target != "tensorrt":
-            quantized = onnx.load(str(self.out))
-            if keep_float_islands(quantized):
-                onnx.save(quantized, str(self.out))
-        return source
-
-
 def apply(config: QuantizeConfig, ctx: StepContext) -> StepResult:
     if ctx.onnx_path is None:
         raise RecipeError("quantize must come after export (there is no ONNX graph yet)")
@@ -404,18 +334,18 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
         }
 
     out = ctx.workdir / "model.int8.onnx"
-    run = _Run(model, corrections, reader, preset, config, tmp, out)
+    run = QdqQuantizer(model, corrections, reader, preset, config, tmp, out)
     ctx.log(
         f"quantize: {config.calibration.method} calibration on {len(calib_frames)} frame(s), "
         "then int8 QDQ"
     )
-    float_input = run.quantize(user_excluded)
+    run.quantize(user_excluded)
 
     # 3. per-tensor SQNR (always reported; the ranking for the fallback)
     ctx.log(
         f"quantize: SQNR of every quantized tensor on {min(SQNR_FRAMES, len(calib_frames))} frame(s)"
     )
-    act = activation_sqnr(float_input, out, reader, tmp, SQNR_FRAMES)
+    act = activation_sqnr(run.float_input, out, reader, tmp, SQNR_FRAMES)
     wts = weight_sqnr(model, quantized_nodes, config.per_channel, preset.weight_symmetric)
     checks["worst_tensors_sqnr"] = _rounded(worst_tensors(act, wts))
     checks["sqnr_frames"] = min(SQNR_FRAMES, len(calib_frames))
@@ -553,7 +483,7 @@ def _fallback(
     acc: AccuracyConfig | None,
     ctx: StepContext,
     fit_frames: list[Any],
-    run: _Run,
+    run: QdqQuantizer,
     float_onnx: Path,
     model: onnx.ModelProto,
     quantized_nodes: list[onnx.NodeProto],
@@ -690,7 +620,7 @@ def _split_record(
 
 def _drop_one(
     acc: AccuracyConfig,
-    run: _Run,
+    run: QdqQuantizer,
     excluded: list[str],
     ranking: list[dict[str, Any]],
     measure: Any,
