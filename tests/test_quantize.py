@@ -36,8 +36,10 @@ from cmsnet_export.errors import RecipeError
 from cmsnet_export.quantization import (
     FrameReader,
     equalize,
+    read_tensorrt_cache,
     select_calibration_frames,
     sensitivity,
+    write_tensorrt_cache,
 )
 from cmsnet_export.quantization.bias_correction import _conv_delta
 from cmsnet_export.quantization.calibration import (
@@ -46,7 +48,6 @@ from cmsnet_export.quantization.calibration import (
     calibrator_options,
 )
 from cmsnet_export.quantization.presets import resolve_preset
-from cmsnet_export.quantization.tensorrt import read_tensorrt_cache, write_tensorrt_cache
 from cmsnet_export.steps import fp16, quantize
 from cmsnet_export.steps.base import StepContext
 from cmsnet_export.steps.quantize import CalibrationConfig

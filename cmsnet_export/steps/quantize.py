@@ -4,44 +4,36 @@ The float graph is pre-processed (shape inference, basic fusions), optionally eq
 and bias-corrected, calibrated once on stratified train frames, then quantized in QDQ format.
 QDQ rather than QOperator because every consumer reads it: onnxruntime fuses it into int8
 kernels, TensorRT and OpenVINO take explicit Q/DQ as their quantization recipe. What the targets
-need differs, hence presets (``quantization.presets``): onnxruntime, tensorrt, openvino.
+need differs, hence presets (``quantization.presets``). The int8 graph is scored against the
+float ONNX graph; with ``accuracy`` set, the budget (``quantization.budget``), fitted on val and
+reported on the eval split, keeps the most sensitive nodes in float until it holds. Node names
+(for ``exclude`` too) are those of the graph after ``quant_pre_process``, i.e. the export's names.
 
-The int8 graph is always scored against the float ONNX graph (not the PyTorch reference: the
-question is what quantization itself cost). With ``accuracy`` set, while the budget is missed on
-frames of ``accuracy.split`` (val) the most sensitive nodes are kept in float, a batch at a time,
-and the step fails with the numbers if ``max_excluded`` nodes are not enough. The search is
-fitted on val and the result then scored on the eval split, which no search saw: a budget chosen
-and judged on the same frames reports the frames' luck, not the quantization's cost. Node names (for
-``exclude`` too) are those of the graph after ``quant_pre_process``, i.e. the export's names.
+This module is the recipe's side: the config and the order of the phases. The mechanisms live in
+``cmsnet_export.quantization``.
 """
 
 from __future__ import annotations
 
 import re
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 import onnx
-from onnxruntime.quantization import QuantType
 from onnxruntime.quantization.shape_inference import quant_pre_process
 from pydantic import Field, field_validator, model_validator
 
 from ..artefact_metadata import Calibration, update_metadata
-from ..data.kamino import spread
+from ..data.kamino import Frame
 from ..errors import RecipeError
-from ..metrics import HEADLINE_CLASSES, ConfusionMatrix, scores
-from ..quantization.bias_correction import (
-    measure_bias_corrections,
-)
-from ..quantization.calibration import (
-    FrameReader,
-    select_calibration_frames,
-    tag_counts,
-)
+from ..quantization.bias_correction import measure_bias_corrections
+from ..quantization.budget import fit_frames, keep_nodes_in_float, score_on_eval
+from ..quantization.calibration import FrameReader, select_calibration_frames, tag_counts
 from ..quantization.equalize import equalize as cross_layer_equalize
+from ..quantization.notes import exclusion_list, rounded_rows, step_notes, summary_line
 from ..quantization.presets import TargetPreset, resolve_preset
 from ..quantization.qdq_graph import (
     drop_unused_opsets,
@@ -58,13 +50,7 @@ from ..quantization.sensitivity import (
     weight_sqnr,
     worst_tensors,
 )
-from ..quantization.tensorrt import (
-    tensor_amax,
-    trtexec_shapes,
-    write_dynamic_range,
-    write_tensorrt_cache,
-)
-from ..runtimes import OrtPredictor
+from ..quantization.tensorrt import tensor_amax, write_dynamic_range, write_tensorrt_cache
 from .base import StepConfig, StepContext, StepResult
 
 
@@ -153,103 +139,6 @@ class QuantizeConfig(StepConfig):
         return self
 
 
-# ------------------------------------------------------------------ accuracy
-
-
-@dataclass
-class _Measurement:
-    """One model's scores on the eval frames, overall and per condition, and its labels."""
-
-    overall: Any
-    per_condition: dict[str, Any]
-    predictions: list[np.ndarray]
-
-    @property
-    def miou(self) -> float | None:
-        return self.overall.miou
-
-    @property
-    def miou_headline(self) -> float | None:
-        return self.overall.miou_headline
-
-
-def _scores(
-    predictor: OrtPredictor,
-    frames: list[Any],
-    images: np.ndarray,
-    labels: np.ndarray,
-    names: list[str],
-) -> _Measurement:
-    cm = ConfusionMatrix(len(names))
-    by_tag: dict[str, ConfusionMatrix] = {}
-    predictions = []
-    for i, frame in enumerate(frames):
-        pred = predictor(images[i : i + 1])[0]
-        cm.update(labels[i], pred)
-        for tag in frame.tags:
-            by_tag.setdefault(tag, ConfusionMatrix(len(names))).update(labels[i], pred)
-        predictions.append(pred.astype(np.uint8))
-    return _Measurement(
-        overall=scores(cm, names, HEADLINE_CLASSES),
-        per_condition={t: scores(m, names, HEADLINE_CLASSES) for t, m in sorted(by_tag.items())},
-        predictions=predictions,
-    )
-
-
-def _agreement(reference: _Measurement, candidate: _Measurement) -> float:
-    same = sum(
-        int((a == b).sum())
-        for a, b in zip(reference.predictions, candidate.predictions, strict=True)
-    )
-    return same / max(1, sum(p.size for p in reference.predictions))
-
-
-def _worst_condition(reference: _Measurement, candidate: _Measurement) -> tuple[str, float]:
-    drops = [
-        (tag, 100.0 * (ref.miou - candidate.per_condition[tag].miou))
-        for tag, ref in reference.per_condition.items()
-        if ref.miou is not None and candidate.per_condition[tag].miou is not None
-    ]
-    return max(drops, key=lambda d: d[1], default=("none", 0.0))
-
-
-def _violations(acc: AccuracyConfig, reference: _Measurement, current: _Measurement) -> list[str]:
-    """Every part of the accuracy budget the quantized model misses, worded for the user."""
-    out = []
-    drop = _drop_pp(reference, current)
-    if drop > acc.max_miou_drop:
-        out.append(f"mIoU drop {drop:.3f} pp > {acc.max_miou_drop} pp")
-    if acc.max_condition_drop is not None:
-        tag, worst = _worst_condition(reference, current)
-        if worst > acc.max_condition_drop:
-            out.append(f"{tag} drop {worst:.3f} pp > {acc.max_condition_drop} pp")
-    if acc.min_pixel_agreement is not None:
-        agreement = _agreement(reference, current)
-        if agreement < acc.min_pixel_agreement:
-            out.append(f"pixel agreement {agreement:.4%} < {acc.min_pixel_agreement:.2%}")
-    return out
-
-
-def _round_record(excluded: int, reference: _Measurement, current: _Measurement) -> dict[str, Any]:
-    tag, worst = _worst_condition(reference, current)
-    return {
-        "excluded": excluded,
-        "miou_drop_pp": _drop_pp(reference, current),
-        "worst_condition": tag,
-        "worst_condition_drop_pp": worst,
-        "pixel_agreement": _agreement(reference, current),
-    }
-
-
-def _drop_pp(reference: Any, candidate: Any) -> float:
-    if reference.miou is None or candidate.miou is None:
-        raise RecipeError("quantize.accuracy: no class present in the eval frames; no mIoU")
-    return (reference.miou - candidate.miou) * 100.0
-
-
-# ------------------------------------------------------------------ the step
-
-
 def apply(config: QuantizeConfig, ctx: StepContext) -> StepResult:
     if ctx.onnx_path is None:
         raise RecipeError("quantize must come after export (there is no ONNX graph yet)")
@@ -266,15 +155,39 @@ def apply(config: QuantizeConfig, ctx: StepContext) -> StepResult:
 
 
 def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) -> StepResult:
+    """The phases in order; each adds its checks in the order report.json lists them."""
     checks: dict[str, Any] = {"target": config.target}
     preset = resolve_preset(config, opset_version(onnx.load(str(source), load_external_data=False)))
-
-    # 1. calibration and fitting frames (selected before any heavy work: a bad split fails fast)
-    all_frames = ctx.data.frames if ctx.data is not None else []
-    fit_frames = _fit_frames(config.accuracy, ctx)
-    selected = select_calibration_frames(
-        all_frames, [*ctx.eval_frames, *fit_frames], config.calibration
+    fit = fit_frames(config.accuracy, ctx)  # before any heavy work: a bad split fails fast
+    calib_frames, calib_images = _calibration_frames(config, ctx, fit, checks)
+    graph = _prepare(config, ctx, source, tmp, preset, calib_images, checks)
+    out = ctx.workdir / "model.int8.onnx"
+    quantizer = QdqQuantizer(graph.model, graph.corrections, graph.reader, preset, config, tmp, out)
+    ctx.log(
+        f"quantize: {config.calibration.method} calibration on {len(calib_frames)} frame(s), "
+        "then int8 QDQ"
     )
+    quantizer.quantize(graph.excluded)
+    act, wts = _sensitivity(config, ctx, graph, quantizer, checks)
+    auto = _accuracy(config, ctx, source, fit, graph, quantizer, act, wts, checks)
+    checks["excluded"] = exclusion_list(config, graph.node_names, graph.stem, auto)
+    _finish(config, out, source, len(calib_frames), graph, checks)
+    float_onnx = ctx.float_onnx_path or source
+    if config.tensorrt_calibration_cache:
+        _tensorrt_files(config, ctx, float_onnx, graph.reader, tmp, checks)
+    ctx.onnx_path = out
+    ctx.precision = "int8"
+    ctx.notes.extend(step_notes(config, preset, out, float_onnx, checks))
+    kept = len(graph.excluded) + len(auto)
+    return StepResult(summary=summary_line(config, len(calib_frames), kept, checks), checks=checks)
+
+
+def _calibration_frames(
+    config: QuantizeConfig, ctx: StepContext, fit: list[Frame], checks: dict[str, Any]
+) -> tuple[list[Frame], np.ndarray]:
+    """The calibration frames and their images: never an eval frame nor one the budget fits on."""
+    all_frames = ctx.data.frames if ctx.data is not None else []
+    selected = select_calibration_frames(all_frames, [*ctx.eval_frames, *fit], config.calibration)
     calib_frames, calib_images, _ = ctx.load(selected)
     if len(calib_frames) < config.calibration.frames:
         ctx.log(
@@ -294,8 +207,32 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
             else {}
         ),
     }
+    return calib_frames, calib_images
 
-    # 2. pre-processing (+ CLE, + bias correction)
+
+@dataclass
+class _FloatGraph:
+    """The float graph the quantizer starts from, and what the recipe keeps out of int8."""
+
+    model: onnx.ModelProto  # pre-processed (+ equalized)
+    reader: FrameReader
+    node_names: list[str]
+    stem: list[str]  # kept in float by the preset
+    excluded: list[str]  # quantize.exclude's nodes, then the stem
+    quantized_nodes: list[onnx.NodeProto]
+    corrections: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def _prepare(
+    config: QuantizeConfig,
+    ctx: StepContext,
+    source: Path,
+    tmp: Path,
+    preset: TargetPreset,
+    calib_images: np.ndarray,
+    checks: dict[str, Any],
+) -> _FloatGraph:
+    """Pre-processing, CLE, the recipe's exclusions (checked against the graph), bias correction."""
     pre = tmp / "preprocessed.onnx"
     quant_pre_process(str(source), str(pre))
     model = onnx.load(str(pre))
@@ -304,96 +241,113 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
         model, report = cross_layer_equalize(model)
         checks["equalization"] = {k: v for k, v in report.to_dict().items() if k != "details"}
     node_names = [n.name for n in model.graph.node]
-    user_excluded, unused = match_nodes(config.exclude, node_names)
+    excluded, unused = match_nodes(config.exclude, node_names)
     if unused:
         raise RecipeError(
             f"quantize.exclude: {', '.join(map(repr, unused))} match(es) no node of the graph "
             f"(node names look like {node_names[0]!r})"
         )
-    stem = [n for n in stem_convs(model) if n not in user_excluded] if preset.float_stem else []
-    user_excluded += stem
+    stem = [n for n in stem_convs(model) if n not in excluded] if preset.float_stem else []
+    excluded += stem
     quantized_nodes = [
-        n for n in model.graph.node if n.op_type in preset.op_types and n.name not in user_excluded
+        n for n in model.graph.node if n.op_type in preset.op_types and n.name not in excluded
     ]
-    corrections: dict[str, np.ndarray] = {}
+    graph = _FloatGraph(model, reader, node_names, stem, excluded, quantized_nodes)
     if config.bias_correction:
-        ctx.log(f"quantize: bias correction of {len(quantized_nodes)} node(s)")
-        corrections = measure_bias_corrections(
-            model,
-            reader,
-            [n.name for n in quantized_nodes if n.op_type == "Conv"],
-            per_channel=config.per_channel,
-            symmetric=preset.weight_symmetric,
-            threads=ctx.threads,
-        )
-        shifts = [float(np.abs(v).max()) for v in corrections.values()]
-        checks["bias_correction"] = {
-            "convs": len(corrections),
-            "max_abs_shift": max(shifts) if shifts else None,
-            "median_max_abs_shift": float(np.median(shifts)) if shifts else None,
-        }
+        graph.corrections = _bias_corrections(config, ctx, graph, preset, checks)
+    return graph
 
-    out = ctx.workdir / "model.int8.onnx"
-    run = QdqQuantizer(model, corrections, reader, preset, config, tmp, out)
-    ctx.log(
-        f"quantize: {config.calibration.method} calibration on {len(calib_frames)} frame(s), "
-        "then int8 QDQ"
+
+def _bias_corrections(
+    config: QuantizeConfig,
+    ctx: StepContext,
+    graph: _FloatGraph,
+    preset: TargetPreset,
+    checks: dict[str, Any],
+) -> dict[str, np.ndarray]:
+    ctx.log(f"quantize: bias correction of {len(graph.quantized_nodes)} node(s)")
+    corrections = measure_bias_corrections(
+        graph.model,
+        graph.reader,
+        [n.name for n in graph.quantized_nodes if n.op_type == "Conv"],
+        per_channel=config.per_channel,
+        symmetric=preset.weight_symmetric,
+        threads=ctx.threads,
     )
-    run.quantize(user_excluded)
+    shifts = [float(np.abs(v).max()) for v in corrections.values()]
+    checks["bias_correction"] = {
+        "convs": len(corrections),
+        "max_abs_shift": max(shifts) if shifts else None,
+        "median_max_abs_shift": float(np.median(shifts)) if shifts else None,
+    }
+    return corrections
 
-    # 3. per-tensor SQNR (always reported; the ranking for the fallback)
-    ctx.log(
-        f"quantize: SQNR of every quantized tensor on {min(SQNR_FRAMES, len(calib_frames))} frame(s)"
+
+def _sensitivity(
+    config: QuantizeConfig,
+    ctx: StepContext,
+    graph: _FloatGraph,
+    quantizer: QdqQuantizer,
+    checks: dict[str, Any],
+) -> tuple[dict[str, dict[str, float]], dict[str, float]]:
+    """Per-tensor SQNR: always reported, and the ranking the budget keeps nodes in float by."""
+    frames = min(SQNR_FRAMES, len(graph.reader))
+    ctx.log(f"quantize: SQNR of every quantized tensor on {frames} frame(s)")
+    act = activation_sqnr(
+        quantizer.float_input, quantizer.out, graph.reader, quantizer.tmp, SQNR_FRAMES
     )
-    act = activation_sqnr(run.float_input, out, reader, tmp, SQNR_FRAMES)
-    wts = weight_sqnr(model, quantized_nodes, config.per_channel, preset.weight_symmetric)
-    checks["worst_tensors_sqnr"] = _rounded(worst_tensors(act, wts))
-    checks["sqnr_frames"] = min(SQNR_FRAMES, len(calib_frames))
+    wts = weight_sqnr(
+        graph.model, graph.quantized_nodes, config.per_channel, quantizer.preset.weight_symmetric
+    )
+    checks["worst_tensors_sqnr"] = rounded_rows(worst_tensors(act, wts))
+    checks["sqnr_frames"] = frames
+    return act, wts
 
-    # 4. accuracy budget
-    excluded = list(user_excluded)
+
+def _accuracy(
+    config: QuantizeConfig,
+    ctx: StepContext,
+    source: Path,
+    fit: list[Frame],
+    graph: _FloatGraph,
+    quantizer: QdqQuantizer,
+    act: dict[str, dict[str, float]],
+    wts: dict[str, float],
+    checks: dict[str, Any],
+) -> list[dict[str, Any]]:
+    """With a budget, the search on the fitted split; with eval frames, the int8 graph scored
+    there (budget or not). Returns the nodes the budget kept in float."""
+    acc = config.accuracy
+    if acc is None and not ctx.eval_frames:
+        return []
+    if not ctx.eval_frames:
+        raise RecipeError("quantize.accuracy: there are no eval frames to measure the drop on")
     auto: list[dict[str, Any]] = []
-    if config.accuracy is not None or ctx.eval_frames:
-        auto, accuracy = _fallback(
-            config.accuracy,
-            ctx,
-            fit_frames,
-            run,
-            source,
-            model,
-            quantized_nodes,
-            act,
-            wts,
-            excluded,
+    fitted = None
+    if acc is not None:
+        ranking = rank_nodes(graph.model, graph.quantized_nodes, act, wts)
+        auto, fitted = keep_nodes_in_float(
+            acc, ctx, fit, source, quantizer, ranking, graph.excluded
         )
-        checks["accuracy"] = accuracy
-        excluded += [a["node"] for a in auto]
+    checks["accuracy"] = {
+        "reference": "float ONNX",
+        "budget": acc.model_dump() if acc is not None else None,
+        "method": acc.method if acc is not None else None,
+        "fitted": fitted,
+        "reported": score_on_eval(acc, ctx, source, quantizer.out),
+    }
+    return auto
 
-    checks["excluded"] = (
-        [
-            {
-                "pattern": p,
-                "nodes": match_nodes([p], node_names)[0],
-                "reason": "listed in quantize.exclude",
-            }
-            for p in config.exclude
-        ]
-        + [
-            {"node": n, "op": "Conv", "reason": f"float_stem ({config.target} preset)"}
-            for n in stem
-        ]
-        + [
-            {
-                "node": a["node"],
-                "op": a["op"],
-                "reason": a["reason"],
-                "sqnr_db": _r(a.get("sqnr_db")),
-                "worst_tensor": a.get("worst"),
-                **({"drop_pp_alone": _r(a["drop_pp_alone"])} if "drop_pp_alone" in a else {}),
-            }
-            for a in auto
-        ]
-    )
+
+def _finish(
+    config: QuantizeConfig,
+    out: Path,
+    source: Path,
+    calibration_frames: int,
+    graph: _FloatGraph,
+    checks: dict[str, Any],
+) -> None:
+    """The int8 file as shipped: only the opsets it uses, the artefact metadata; its facts."""
     int8_model = onnx.load(str(out))
     drop_unused_opsets(int8_model)
     update_metadata(
@@ -402,288 +356,34 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
         target=config.target,
         calibration=Calibration(
             method=config.calibration.method,
-            frames=len(calib_frames),
+            frames=calibration_frames,
             split=config.calibration.split,
         ),
     )
     onnx.save(int8_model, str(out))
     checks["qdq"] = qdq_summary(int8_model)
-    checks["op_types_quantized"] = sorted({n.op_type for n in quantized_nodes})
+    checks["op_types_quantized"] = sorted({n.op_type for n in graph.quantized_nodes})
     checks["bytes_float"] = source.stat().st_size
     checks["bytes_int8"] = out.stat().st_size
     checks["size_ratio"] = out.stat().st_size / source.stat().st_size
 
-    # 5. TensorRT's own calibration cache for the FP32 graph
-    float_onnx = ctx.float_onnx_path or source
-    if config.tensorrt_calibration_cache:
-        amax = tensor_amax(float_onnx, reader, config.calibration, tmp)
-        cache = write_tensorrt_cache(
-            amax, ctx.workdir / "calibration.cache", config.tensorrt_version
-        )
-        ranges = write_dynamic_range(amax, ctx.workdir / "dynamic_range.txt")
-        ctx.extra_files["calibration.cache"] = cache
-        ctx.extra_files["dynamic_range.txt"] = ranges
-        checks["tensorrt_calibration_cache"] = {
-            "tensors": len(amax),
-            "header": cache.read_text().splitlines()[0],
-            "for": float_onnx.name,
-        }
 
-    ctx.onnx_path = out
-    ctx.precision = "int8"
-    ctx.notes.extend(_notes(config, preset, out, float_onnx, checks))
-    kept = len(excluded)
-    summary = (
-        f"int8 QDQ for {config.target} ({config.calibration.method} calibration on "
-        f"{len(calib_frames)} frames), file {checks['size_ratio']:.0%} of float"
-        + (f", {kept} node(s) kept in float" if kept else "")
-    )
-    if "accuracy" in checks:
-        fitted, reported = checks["accuracy"]["fitted"], checks["accuracy"]["reported"]
-        if fitted is not None:
-            summary += (
-                f", budget fitted on {fitted['split']} ({len(fitted['frames'])} frames): mIoU drop "
-                f"{fitted['miou_drop_pp']:.2f} pp"
-            )
-        summary += (
-            f", on {reported['split']} ({len(reported['frames'])} frames): mIoU drop "
-            f"{reported['miou_drop_pp']:.2f} pp vs float ONNX"
-        )
-        if reported["holds"] is False:
-            summary += f"; BUDGET MISSED on {reported['split']}: {'; '.join(reported['missed'])}"
-    return StepResult(summary=summary, checks=checks)
-
-
-def _fit_frames(acc: AccuracyConfig | None, ctx: StepContext) -> list[Any]:
-    """The frames the budget's search is fitted on: ``acc.split``, never an eval frame."""
-    if acc is None:
-        return []
-    eval_splits = sorted({f.split for f in ctx.eval_frames})
-    if acc.split in eval_splits:
-        raise RecipeError(
-            f"quantize.accuracy.split is {acc.split!r}, the eval split; a budget fitted on the "
-            "frames it is reported on reports their luck: fit it on val"
-        )
-    frames = [f for f in (ctx.data.frames if ctx.data is not None else []) if f.split == acc.split]
-    if not frames:
-        raise RecipeError(
-            f"quantize.accuracy: split {acc.split!r} has no frames to fit the budget on"
-        )
-    eval_keys = {f.rel for f in ctx.eval_frames}
-    leaked = sorted(f.rel for f in frames if f.rel in eval_keys)
-    if leaked:
-        raise RecipeError(
-            f"quantize.accuracy: {len(leaked)} frame(s) of split {acc.split!r} are also eval "
-            f"frames ({', '.join(leaked[:5])}); fitting and reporting must be disjoint"
-        )
-    return spread(frames, acc.frames) if acc.frames else frames
-
-
-def _fallback(
-    acc: AccuracyConfig | None,
-    ctx: StepContext,
-    fit_frames: list[Any],
-    run: QdqQuantizer,
-    float_onnx: Path,
-    model: onnx.ModelProto,
-    quantized_nodes: list[onnx.NodeProto],
-    act: dict[str, dict[str, float]],
-    wts: dict[str, float],
-    excluded: list[str],
-) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """With a budget, keep the most sensitive nodes in float until it holds on ``fit_frames``;
-    then (and without a budget, alone) score the result on the eval frames.
-    """
-    if not ctx.eval_frames:
-        raise RecipeError("quantize.accuracy: there are no eval frames to measure the drop on")
-    names = list(ctx.class_names)
-
-    def on(frames: list[Any]) -> Any:
-        frames, images, labels = ctx.load(frames)
-        reference = _scores(
-            OrtPredictor(float_onnx, threads=ctx.threads, name="float"),
-            frames,
-            images,
-            labels,
-            names,
-        )
-
-        def measure() -> _Measurement:
-            int8 = OrtPredictor(run.out, threads=ctx.threads, name="int8")
-            return _scores(int8, frames, images, labels, names)
-
-        return frames, reference, measure
-
-    auto: list[dict[str, Any]] = []
-    fitted = None
-    if acc is not None:
-        ctx.log(f"quantize: fitting the budget on {len(fit_frames)} {acc.split} frame(s)")
-        frames, reference, measure = on(fit_frames)
-        current = measure()
-        history = [_round_record(0, reference, current)]
-        _log_round(ctx, 0, history[-1], 0)
-        ranking = rank_nodes(
-            model, [n for n in quantized_nodes if n.name not in excluded], act, wts
-        )
-        reason = "lowest SQNR"
-        if acc.method == "drop_one" and _violations(acc, reference, current):
-            ranking, reason = (
-                _drop_one(acc, run, excluded, ranking, measure, reference),
-                "drop-one gain",
-            )
-        while missed := _violations(acc, reference, current):
-            if len(auto) >= acc.max_excluded or len(auto) >= len(ranking):
-                limit = (
-                    f"max_excluded {acc.max_excluded}"
-                    if len(auto) >= acc.max_excluded
-                    else "no quantized node left to keep in float"
-                )
-                raise RecipeError(
-                    f"quantize.accuracy: {'; '.join(missed)} after keeping {len(auto)} node(s) "
-                    f"in float ({limit}) (measured on {len(frames)} {acc.split} frames against "
-                    f"the float ONNX; int8 mIoU {current.miou * 100:.2f} %, float "
-                    f"{reference.miou * 100:.2f} %); kept in float: "
-                    + (", ".join(a["node"] for a in auto) or "none")
-                )
-            take = min(acc.batch, acc.max_excluded - len(auto))
-            for entry in ranking[len(auto) : len(auto) + take]:
-                auto.append(
-                    {**entry, "reason": f"accuracy budget ({reason}, fitted on {acc.split})"}
-                )
-            run.quantize(excluded + [a["node"] for a in auto])
-            current = measure()
-            history.append(_round_record(len(auto), reference, current))
-            _log_round(ctx, len(history) - 1, history[-1], take)
-        fitted = {
-            **_split_record(acc.split, frames, reference, current, acc),
-            "rounds": _rounded(history),
-        }
-    ctx.log(f"quantize: measuring int8 against float on {len(ctx.eval_frames)} eval frame(s)")
-    frames, reference, measure = on(ctx.eval_frames)
-    reported = _split_record(frames[0].split, frames, reference, measure(), acc)
-    return auto, {
-        "reference": "float ONNX",
-        "budget": acc.model_dump() if acc is not None else None,
-        "method": acc.method if acc is not None else None,
-        "fitted": fitted,
-        "reported": reported,
-    }
-
-
-def _log_round(ctx: StepContext, i: int, record: dict[str, Any], added: int) -> None:
-    """One line per budget round, so a long fallback shows what it tried and what it measured."""
-    ctx.log(
-        f"quantize: budget round {i}: {record['excluded']} node(s) kept in float (+{added}), "
-        f"mIoU drop {record['miou_drop_pp']:.3f} pp, worst condition "
-        f"{record['worst_condition']} {record['worst_condition_drop_pp']:.3f} pp, "
-        f"pixel agreement {100 * record['pixel_agreement']:.3f} %"
-    )
-
-
-def _split_record(
-    split: str,
-    frames: list[Any],
-    reference: _Measurement,
-    current: _Measurement,
-    acc: AccuracyConfig | None,
-) -> dict[str, Any]:
-    """One split's scores of the final int8 graph against the float ONNX, and the budget's
-    verdict on them (``holds`` is None without a budget)."""
-    missed = _violations(acc, reference, current) if acc is not None else []
-    headline_drop = (
-        (reference.miou_headline - current.miou_headline) * 100.0
-        if reference.miou_headline is not None and current.miou_headline is not None
-        else None
-    )
-    return {
-        "split": split,
-        "frames": [f.rel for f in frames],
-        "miou_float": reference.miou,
-        "miou_int8": current.miou,
-        "miou_drop_pp": _drop_pp(reference, current),
-        "miou_headline_float": reference.miou_headline,
-        "miou_headline_int8": current.miou_headline,
-        "miou_headline_drop_pp": headline_drop,
-        "per_condition_drop_pp": {
-            tag: _r(100.0 * (ref.miou - current.per_condition[tag].miou))
-            for tag, ref in reference.per_condition.items()
-            if ref.miou is not None and current.per_condition[tag].miou is not None
-        },
-        "worst_condition": dict(
-            zip(("condition", "drop_pp"), _worst_condition(reference, current), strict=True)
-        ),
-        "pixel_agreement": _agreement(reference, current),
-        "holds": None if acc is None else not missed,
-        "missed": missed,
-    }
-
-
-def _drop_one(
-    acc: AccuracyConfig,
-    run: QdqQuantizer,
-    excluded: list[str],
-    ranking: list[dict[str, Any]],
-    measure: Any,
-    reference: Any,
-) -> list[dict[str, Any]]:
-    """Re-rank the SQNR shortlist by the measured mIoU gain of keeping each node alone in float.
-
-    Each candidate costs one quantization and one evaluation, so only the 3 × max_excluded
-    lowest-SQNR nodes are measured; the rest keep their SQNR order behind them.
-    """
-    shortlist = ranking[: max(3 * acc.max_excluded, acc.batch)]
-    measured = []
-    for entry in shortlist:
-        run.quantize([*excluded, entry["node"]])
-        measured.append({**entry, "drop_pp_alone": _drop_pp(reference, measure())})
-    measured.sort(key=lambda e: e["drop_pp_alone"])
-    return measured + ranking[len(shortlist) :]
-
-
-def _notes(
+def _tensorrt_files(
     config: QuantizeConfig,
-    preset: TargetPreset,
-    out: Path,
+    ctx: StepContext,
     float_onnx: Path,
+    reader: FrameReader,
+    tmp: Path,
     checks: dict[str, Any],
-) -> list[str]:
-    notes = [
-        f"int8 ({config.target} preset): {out.name} is a QDQ graph calibrated with "
-        f"{config.calibration.method} on {len(checks['calibration']['frames'])} "
-        f"{config.calibration.split} frames."
-    ]
-    if config.target == "tensorrt":
-        notes.append(
-            "TensorRT preset: symmetric int8 (zero points 0), weights kept in float with Q/DQ "
-            "pairs, one Q/DQ pair per consumer, residual Add inputs quantized, Softmax/ArgMax "
-            "left in float."
-        )
-        notes.append(
-            f"TensorRT engine from the QDQ graph: trtexec --onnx={out.name} --int8 --fp16 "
-            f"--saveEngine={out.stem}.plan{trtexec_shapes(out)}"
-        )
-    if config.tensorrt_calibration_cache:
-        notes.append(
-            f"TensorRT engine from the FP32 graph with the calibration cache (implicit "
-            f"quantization, TensorRT {config.tensorrt_version}): trtexec --onnx={float_onnx.name} "
-            f"--int8 --calib=calibration.cache --saveEngine={float_onnx.stem}.calibrated-int8.plan"
-            f"{trtexec_shapes(float_onnx)} "
-            "(the cache is tied to the TensorRT version in its header)"
-        )
-    if config.target == "openvino":
-        notes.append("OpenVINO reads the QDQ graph directly: ov.convert_model('model.int8.onnx').")
-    if config.target != "tensorrt":
-        kind = "int8" if preset.activation_type == QuantType.QInt8 else "uint8"
-        sym = "symmetric" if preset.activation_symmetric else "asymmetric"
-        notes.append(
-            f"activations: {sym} {kind}, weights: int8 (per-channel: {config.per_channel})."
-        )
-    return notes
-
-
-def _r(value: float | None) -> float | None:
-    return None if value is None else round(float(value), 3)
-
-
-def _rounded(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    return [{k: (_r(v) if isinstance(v, float) else v) for k, v in row.items()} for row in rows]
+) -> None:
+    """TensorRT's own calibration cache (and dynamic ranges) for the FP32 graph."""
+    amax = tensor_amax(float_onnx, reader, config.calibration, tmp)
+    cache = write_tensorrt_cache(amax, ctx.workdir / "calibration.cache", config.tensorrt_version)
+    ranges = write_dynamic_range(amax, ctx.workdir / "dynamic_range.txt")
+    ctx.extra_files["calibration.cache"] = cache
+    ctx.extra_files["dynamic_range.txt"] = ranges
+    checks["tensorrt_calibration_cache"] = {
+        "tensors": len(amax),
+        "header": cache.read_text().splitlines()[0],
+        "for": float_onnx.name,
+    }

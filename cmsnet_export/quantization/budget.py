@@ -1,0 +1,298 @@
+"""The accuracy budget: which nodes stay in float so the int8 graph keeps close to the float one.
+
+The int8 graph is always scored against the float ONNX graph (not the PyTorch reference: the
+question is what quantization itself cost). While the budget is missed on the frames of
+``accuracy.split`` (val), the most sensitive nodes are kept in float, a batch at a time, and the
+search fails with the numbers if ``max_excluded`` nodes are not enough. The search is fitted on
+val and the result then scored on the eval split, which no search saw: a budget chosen and judged
+on the same frames reports the frames' luck, not the quantization's cost.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ..data.kamino import Frame, spread
+from ..errors import RecipeError
+from ..evaluate import Evaluation, evaluate
+from ..metrics import Scores
+from ..runtimes import OrtPredictor
+from .notes import rounded, rounded_rows
+from .quantizer import QdqQuantizer
+
+if TYPE_CHECKING:  # the recipe's schema lives with the step; the step imports this module
+    from ..steps.base import StepContext
+    from ..steps.quantize import AccuracyConfig
+
+
+def fit_frames(acc: AccuracyConfig | None, ctx: StepContext) -> list[Frame]:
+    """The frames the budget's search is fitted on: ``acc.split``, never an eval frame."""
+    if acc is None:
+        return []
+    eval_splits = sorted({f.split for f in ctx.eval_frames})
+    if acc.split in eval_splits:
+        raise RecipeError(
+            f"quantize.accuracy.split is {acc.split!r}, the eval split; a budget fitted on the "
+            "frames it is reported on reports their luck: fit it on val"
+        )
+    frames = [f for f in (ctx.data.frames if ctx.data is not None else []) if f.split == acc.split]
+    if not frames:
+        raise RecipeError(
+            f"quantize.accuracy: split {acc.split!r} has no frames to fit the budget on"
+        )
+    eval_keys = {f.rel for f in ctx.eval_frames}
+    leaked = sorted(f.rel for f in frames if f.rel in eval_keys)
+    if leaked:
+        raise RecipeError(
+            f"quantize.accuracy: {len(leaked)} frame(s) of split {acc.split!r} are also eval "
+            f"frames ({', '.join(leaked[:5])}); fitting and reporting must be disjoint"
+        )
+    return spread(frames, acc.frames) if acc.frames else frames
+
+
+# ------------------------------------------------------------------ scoring
+
+
+@dataclass
+class _Split:
+    """One split's frames, loaded once, and the float graph's evaluation on them."""
+
+    name: str
+    frames: list[Frame]
+    images: np.ndarray
+    labels: np.ndarray
+    reference: Evaluation
+
+
+def _evaluate(
+    ctx: StepContext,
+    predictor: OrtPredictor,
+    frames: list[Frame],
+    images: np.ndarray,
+    labels: np.ndarray,
+    what: str,
+) -> Evaluation:
+    return evaluate(
+        {predictor.name: predictor},
+        frames,
+        images,
+        labels,
+        ctx.class_names,
+        keep_predictions=len(frames),  # for the pixel agreement with the float graph
+        description=what,
+    )[predictor.name]
+
+
+def _load_split(ctx: StepContext, float_onnx: Path, frames: list[Frame], name: str) -> _Split:
+    frames, images, labels = ctx.load(frames)
+    predictor = OrtPredictor(float_onnx, threads=ctx.threads, name="float")
+    reference = _evaluate(ctx, predictor, frames, images, labels, f"quantize: float on {name}")
+    return _Split(name, frames, images, labels, reference)
+
+
+def _score_int8(ctx: StepContext, split: _Split, int8_onnx: Path, what: str) -> Evaluation:
+    """The int8 graph as it is on disk now (each round rewrites it), on ``split``'s frames."""
+    predictor = OrtPredictor(int8_onnx, threads=ctx.threads, name="int8")
+    description = f"quantize: int8 {what} on {split.name}"
+    return _evaluate(ctx, predictor, split.frames, split.images, split.labels, description)
+
+
+def _agreement(reference: Evaluation, candidate: Evaluation) -> float:
+    """Share of pixels labelled as the float graph labels them (the two were scored apart, so
+    from their kept labels, not ``Evaluation.agreement``)."""
+    same = sum(
+        int((a == b).sum())
+        for a, b in zip(reference.predictions, candidate.predictions, strict=True)
+    )
+    return same / max(1, sum(p.size for p in reference.predictions))
+
+
+def _condition_drops(reference: Evaluation, candidate: Evaluation) -> list[tuple[str, float]]:
+    """mIoU drop (pp) of every condition both graphs have an mIoU for."""
+    drops = []
+    for tag, ref in reference.per_condition.items():
+        ref_miou, miou = ref.miou, candidate.per_condition[tag].miou
+        if ref_miou is not None and miou is not None:
+            drops.append((tag, 100.0 * (ref_miou - miou)))
+    return drops
+
+
+def _worst_condition(reference: Evaluation, candidate: Evaluation) -> tuple[str, float]:
+    return max(_condition_drops(reference, candidate), key=lambda d: d[1], default=("none", 0.0))
+
+
+def _drop_pp(reference: Scores, candidate: Scores) -> float:
+    if reference.miou is None or candidate.miou is None:
+        raise RecipeError("quantize.accuracy: no class present in the eval frames; no mIoU")
+    return (reference.miou - candidate.miou) * 100.0
+
+
+def _violations(acc: AccuracyConfig, reference: Evaluation, current: Evaluation) -> list[str]:
+    """Every part of the accuracy budget the quantized model misses, worded for the user."""
+    out = []
+    drop = _drop_pp(reference.overall, current.overall)
+    if drop > acc.max_miou_drop:
+        out.append(f"mIoU drop {drop:.3f} pp > {acc.max_miou_drop} pp")
+    if acc.max_condition_drop is not None:
+        tag, worst = _worst_condition(reference, current)
+        if worst > acc.max_condition_drop:
+            out.append(f"{tag} drop {worst:.3f} pp > {acc.max_condition_drop} pp")
+    if acc.min_pixel_agreement is not None:
+        agreement = _agreement(reference, current)
+        if agreement < acc.min_pixel_agreement:
+            out.append(f"pixel agreement {agreement:.4%} < {acc.min_pixel_agreement:.2%}")
+    return out
+
+
+# ------------------------------------------------------------------ records
+
+
+def _round_record(excluded: int, reference: Evaluation, current: Evaluation) -> dict[str, Any]:
+    tag, worst = _worst_condition(reference, current)
+    return {
+        "excluded": excluded,
+        "miou_drop_pp": _drop_pp(reference.overall, current.overall),
+        "worst_condition": tag,
+        "worst_condition_drop_pp": worst,
+        "pixel_agreement": _agreement(reference, current),
+    }
+
+
+def _log_round(ctx: StepContext, i: int, record: dict[str, Any], added: int) -> None:
+    """One line per budget round, so a long fallback shows what it tried and what it measured."""
+    ctx.log(
+        f"quantize: budget round {i}: {record['excluded']} node(s) kept in float (+{added}), "
+        f"mIoU drop {record['miou_drop_pp']:.3f} pp, worst condition "
+        f"{record['worst_condition']} {record['worst_condition_drop_pp']:.3f} pp, "
+        f"pixel agreement {100 * record['pixel_agreement']:.3f} %"
+    )
+
+
+def _split_record(split: _Split, current: Evaluation, acc: AccuracyConfig | None) -> dict[str, Any]:
+    """One split's scores of the final int8 graph against the float ONNX, and the budget's
+    verdict on them (``holds`` is None without a budget)."""
+    reference = split.reference
+    missed = _violations(acc, reference, current) if acc is not None else []
+    ref, cur = reference.overall, current.overall
+    headline_drop = (
+        (ref.miou_headline - cur.miou_headline) * 100.0
+        if ref.miou_headline is not None and cur.miou_headline is not None
+        else None
+    )
+    return {
+        "split": split.name,
+        "frames": [f.rel for f in split.frames],
+        "miou_float": ref.miou,
+        "miou_int8": cur.miou,
+        "miou_drop_pp": _drop_pp(ref, cur),
+        "miou_headline_float": ref.miou_headline,
+        "miou_headline_int8": cur.miou_headline,
+        "miou_headline_drop_pp": headline_drop,
+        "per_condition_drop_pp": {
+            tag: rounded(drop) for tag, drop in _condition_drops(reference, current)
+        },
+        "worst_condition": dict(
+            zip(("condition", "drop_pp"), _worst_condition(reference, current), strict=True)
+        ),
+        "pixel_agreement": _agreement(reference, current),
+        "holds": None if acc is None else not missed,
+        "missed": missed,
+    }
+
+
+# ------------------------------------------------------------------ the search
+
+
+def keep_nodes_in_float(
+    acc: AccuracyConfig,
+    ctx: StepContext,
+    frames: list[Frame],
+    float_onnx: Path,
+    quantizer: QdqQuantizer,
+    ranking: list[dict[str, Any]],
+    excluded: list[str],
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Keep ``ranking``'s nodes in float, most sensitive first, until the budget holds on
+    ``frames``: (the nodes kept, with why; the fitted split's record with every round)."""
+    ctx.log(f"quantize: fitting the budget on {len(frames)} {acc.split} frame(s)")
+    split = _load_split(ctx, float_onnx, frames, acc.split)
+    current = _score_int8(ctx, split, quantizer.out, "round 0")
+    history = [_round_record(0, split.reference, current)]
+    _log_round(ctx, 0, history[-1], 0)
+    reason = "lowest SQNR"
+    if acc.method == "drop_one" and _violations(acc, split.reference, current):
+        ranking, reason = _drop_one(acc, ctx, split, quantizer, excluded, ranking), "drop-one gain"
+    auto: list[dict[str, Any]] = []
+    while missed := _violations(acc, split.reference, current):
+        if len(auto) >= acc.max_excluded or len(auto) >= len(ranking):
+            raise _budget_missed(acc, missed, auto, split, current)
+        take = min(acc.batch, acc.max_excluded - len(auto))
+        for entry in ranking[len(auto) : len(auto) + take]:
+            auto.append({**entry, "reason": f"accuracy budget ({reason}, fitted on {acc.split})"})
+        quantizer.quantize(excluded + [a["node"] for a in auto])
+        current = _score_int8(ctx, split, quantizer.out, f"round {len(history)}")
+        history.append(_round_record(len(auto), split.reference, current))
+        _log_round(ctx, len(history) - 1, history[-1], take)
+    return auto, {**_split_record(split, current, acc), "rounds": rounded_rows(history)}
+
+
+def _budget_missed(
+    acc: AccuracyConfig,
+    missed: list[str],
+    auto: list[dict[str, Any]],
+    split: _Split,
+    current: Evaluation,
+) -> RecipeError:
+    limit = (
+        f"max_excluded {acc.max_excluded}"
+        if len(auto) >= acc.max_excluded
+        else "no quantized node left to keep in float"
+    )
+    # both are set: the drop in ``missed`` was computed from them
+    int8_miou, float_miou = (e.overall.miou or 0.0 for e in (current, split.reference))
+    return RecipeError(
+        f"quantize.accuracy: {'; '.join(missed)} after keeping {len(auto)} node(s) "
+        f"in float ({limit}) (measured on {len(split.frames)} {acc.split} frames against "
+        f"the float ONNX; int8 mIoU {int8_miou * 100:.2f} %, float "
+        f"{float_miou * 100:.2f} %); kept in float: "
+        + (", ".join(a["node"] for a in auto) or "none")
+    )
+
+
+def _drop_one(
+    acc: AccuracyConfig,
+    ctx: StepContext,
+    split: _Split,
+    quantizer: QdqQuantizer,
+    excluded: list[str],
+    ranking: list[dict[str, Any]],
+) -> list[dict[str, Any]]:
+    """Re-rank the SQNR shortlist by the measured mIoU gain of keeping each node alone in float.
+
+    Each candidate costs one quantization and one evaluation, so only the 3 × max_excluded
+    lowest-SQNR nodes are measured; the rest keep their SQNR order behind them.
+    """
+    shortlist = ranking[: max(3 * acc.max_excluded, acc.batch)]
+    measured = []
+    for i, entry in enumerate(shortlist):
+        quantizer.quantize([*excluded, entry["node"]])
+        current = _score_int8(ctx, split, quantizer.out, f"drop-one {i + 1}/{len(shortlist)}")
+        measured.append(
+            {**entry, "drop_pp_alone": _drop_pp(split.reference.overall, current.overall)}
+        )
+    measured.sort(key=lambda e: e["drop_pp_alone"])
+    return measured + ranking[len(shortlist) :]
+
+
+def score_on_eval(
+    acc: AccuracyConfig | None, ctx: StepContext, float_onnx: Path, int8_onnx: Path
+) -> dict[str, Any]:
+    """The int8 graph against the float graph on the eval frames, which no search saw, with the
+    budget's verdict there (None without a budget)."""
+    ctx.log(f"quantize: measuring int8 against float on {len(ctx.eval_frames)} eval frame(s)")
+    split = _load_split(ctx, float_onnx, ctx.eval_frames, ctx.eval_frames[0].split)
+    return _split_record(split, _score_int8(ctx, split, int8_onnx, "final"), acc)
