@@ -89,7 +89,11 @@ def select_calibration_frames(
         order = list(candidates)
         rng.shuffle(order)
         return order[: config.frames]
+    return _round_robin(candidates, config.frames, rng)
 
+
+def _round_robin(candidates: list[Frame], count: int, rng: random.Random) -> list[Frame]:
+    """``count`` of ``candidates``, one per tag in turn from each tag's seeded shuffle."""
     groups: dict[str, list[Frame]] = {}
     for tag in (*STRATA, OTHER):
         members = [
@@ -103,7 +107,7 @@ def select_calibration_frames(
     chosen: list[Frame] = []
     taken: set[str] = set()
     cursor = dict.fromkeys(groups, 0)
-    target = min(config.frames, len(candidates))
+    target = min(count, len(candidates))
     while len(chosen) < target:
         progressed = False
         for tag, members in groups.items():

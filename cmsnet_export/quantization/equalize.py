@@ -204,51 +204,79 @@ def equalize(
     report = EqualizeReport()
     pairs = _find_pairs(model, report)
     graph = model.graph
-    inits = {i.name: i for i in graph.initializer}
-    arrays: dict[str, np.ndarray] = {}
+    weights = _Weights(graph)
+    before = [weights.ratio(p) for p in pairs]
+    for sweep in range(iterations):
+        worst = 0.0
+        for pair in pairs:
+            worst = max(worst, _scale_pair(pair, weights, min_scale, max_scale))
+        report.iterations = sweep + 1
+        if worst < tolerance:
+            break
+    weights.write_back()
+    _rewrite_clips(graph, pairs, before, weights, report)
+    return model, report
 
-    def get(name: str) -> np.ndarray:
-        if name not in arrays:
-            arrays[name] = numpy_helper.to_array(inits[name]).astype(np.float64)
-        return arrays[name]
 
-    def ratio(pair: _Pair) -> float:
-        r1 = _ranges(get(pair.first.input[1]), 0)
-        r2 = _ranges(get(pair.second.input[1]), 0 if pair.depthwise_second else 1)
+class _Weights:
+    """The pairs' weights and biases in float64 while they are rescaled, written back once (so
+    the sweeps round to the graph's dtype only at the end)."""
+
+    def __init__(self, graph: onnx.GraphProto) -> None:
+        self.inits = {i.name: i for i in graph.initializer}
+        self.arrays: dict[str, np.ndarray] = {}
+
+    def get(self, name: str) -> np.ndarray:
+        if name not in self.arrays:
+            self.arrays[name] = numpy_helper.to_array(self.inits[name]).astype(np.float64)
+        return self.arrays[name]
+
+    def ratio(self, pair: _Pair) -> float:
+        """Widest over narrowest channel range of the pair's two weights (1: equal)."""
+        r1 = _ranges(self.get(pair.first.input[1]), 0)
+        r2 = _ranges(self.get(pair.second.input[1]), 0 if pair.depthwise_second else 1)
         both = np.concatenate([r1, r2])
         both = both[both > 0]
         return float(both.max() / both.min()) if both.size else 1.0
 
-    before = [ratio(p) for p in pairs]
-    for sweep in range(iterations):
-        worst = 0.0
-        for pair in pairs:
-            w1 = get(pair.first.input[1])
-            w2 = get(pair.second.input[1])
-            r1 = _ranges(w1, 0)
-            r2 = _ranges(w2, 0 if pair.depthwise_second else 1)
-            valid = (r1 > 0) & (r2 > 0)
-            s = np.ones_like(r1)
-            s[valid] = np.sqrt(r1[valid] / r2[valid])
-            assert pair.total_scale is not None
-            s = np.clip(s, min_scale / pair.total_scale, max_scale / pair.total_scale)
-            pair.total_scale = pair.total_scale * s
-            worst = max(worst, float(np.abs(np.log(s)).max(initial=0.0)))
-            arrays[pair.first.input[1]] = w1 / s[:, None, None, None]
-            if len(pair.first.input) > 2 and pair.first.input[2]:
-                arrays[pair.first.input[2]] = get(pair.first.input[2]) / s
-            if pair.depthwise_second:
-                arrays[pair.second.input[1]] = w2 * s[:, None, None, None]
-            else:
-                arrays[pair.second.input[1]] = w2 * s[None, :, None, None]
-        report.iterations = sweep + 1
-        if worst < tolerance:
-            break
+    def write_back(self) -> None:
+        for name, value in self.arrays.items():
+            dtype = onnx.helper.tensor_dtype_to_np_dtype(self.inits[name].data_type)
+            self.inits[name].CopyFrom(numpy_helper.from_array(value.astype(dtype), name))
 
-    for name, value in arrays.items():
-        dtype = onnx.helper.tensor_dtype_to_np_dtype(inits[name].data_type)
-        inits[name].CopyFrom(numpy_helper.from_array(value.astype(dtype), name))
 
+def _scale_pair(pair: _Pair, weights: _Weights, min_scale: float, max_scale: float) -> float:
+    """One equalization step of one pair; returns the largest |log s| it applied."""
+    arrays = weights.arrays
+    w1 = weights.get(pair.first.input[1])
+    w2 = weights.get(pair.second.input[1])
+    r1 = _ranges(w1, 0)
+    r2 = _ranges(w2, 0 if pair.depthwise_second else 1)
+    valid = (r1 > 0) & (r2 > 0)
+    s = np.ones_like(r1)
+    s[valid] = np.sqrt(r1[valid] / r2[valid])
+    assert pair.total_scale is not None
+    s = np.clip(s, min_scale / pair.total_scale, max_scale / pair.total_scale)
+    pair.total_scale = pair.total_scale * s
+    step = float(np.abs(np.log(s)).max(initial=0.0))
+    arrays[pair.first.input[1]] = w1 / s[:, None, None, None]
+    if len(pair.first.input) > 2 and pair.first.input[2]:
+        arrays[pair.first.input[2]] = weights.get(pair.first.input[2]) / s
+    if pair.depthwise_second:
+        arrays[pair.second.input[1]] = w2 * s[:, None, None, None]
+    else:
+        arrays[pair.second.input[1]] = w2 * s[None, :, None, None]
+    return step
+
+
+def _rewrite_clips(
+    graph: onnx.GraphProto,
+    pairs: list[_Pair],
+    before: list[float],
+    weights: _Weights,
+    report: EqualizeReport,
+) -> None:
+    """Equalized Clips become ``Relu → Min(per-channel)``; each pair's record goes in the report."""
     bounds: set[str] = set()
     for pair, ratio_before in zip(pairs, before, strict=True):
         assert pair.total_scale is not None
@@ -264,7 +292,7 @@ def equalize(
                 "second": pair.second.name,
                 "activation": pair.act.op_type if pair.act is not None else None,
                 "range_ratio_before": ratio_before,
-                "range_ratio_after": ratio(pair),
+                "range_ratio_after": weights.ratio(pair),
                 "scale_min": float(pair.total_scale.min()),
                 "scale_max": float(pair.total_scale.max()),
             }
@@ -274,7 +302,6 @@ def equalize(
     stale = [i for i in graph.initializer if i.name in bounds and i.name not in used]
     for init in stale:
         graph.initializer.remove(init)
-    return model, report
 
 
 def _clip_to_relu_min(graph: onnx.GraphProto, clip: onnx.NodeProto, threshold: np.ndarray) -> None:
