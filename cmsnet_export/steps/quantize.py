@@ -265,6 +265,8 @@ def _bias_corrections(
     preset: TargetPreset,
     checks: dict[str, Any],
 ) -> dict[str, np.ndarray]:
+    """The output shift each quantized conv's weight rounding causes, measured once on the
+    calibration frames; the quantizer applies them per attempt, skipping nodes kept in float."""
     ctx.log(f"quantize: bias correction of {len(graph.quantized_nodes)} node(s)")
     corrections = measure_bias_corrections(
         graph.model,
