@@ -24,8 +24,8 @@ from onnxruntime.quantization import QuantFormat, quantize_static
 from cmsnet_export.errors import RecipeError
 from cmsnet_export.evaluate import Evaluation
 from cmsnet_export.log_setup import quiet_onnxruntime
+from cmsnet_export.quantization import FrameReader, select_calibration_frames
 from cmsnet_export.steps import STEPS
-from cmsnet_export.steps.calibration import FrameReader, select_calibration_frames
 from cmsnet_export.steps.quantize import QuantizeConfig
 from cmsnet_export.variants import RecipeVariants
 

@@ -33,15 +33,24 @@ from cmsnet_export.artefact_metadata import (
 from cmsnet_export.data.kamino import Frame, KaminoSet, normalise_batch
 from cmsnet_export.data.labelme import CLASSES
 from cmsnet_export.errors import RecipeError
+from cmsnet_export.quantization import (
+    FrameReader,
+    equalize,
+    read_tensorrt_cache,
+    select_calibration_frames,
+    sensitivity,
+    write_tensorrt_cache,
+)
+from cmsnet_export.quantization.bias_correction import _conv_delta
+from cmsnet_export.quantization.calibration import (
+    CALIBRATION_METHODS,
+    calibrate_in_chunks,
+    calibrator_options,
+)
+from cmsnet_export.quantization.presets import resolve_preset
 from cmsnet_export.steps import fp16, quantize
 from cmsnet_export.steps.base import StepContext
-from cmsnet_export.steps.bias_correction import _conv_delta
-from cmsnet_export.steps.calibration import (
-    CalibrationConfig,
-    FrameReader,
-    select_calibration_frames,
-)
-from cmsnet_export.steps.equalize import equalize
+from cmsnet_export.steps.quantize import CalibrationConfig
 
 SIZE = (65, 97)
 CONDITIONS = ("day", "evening", "night", "rain")
@@ -217,7 +226,7 @@ def test_config_and_order_errors(tmp_path: Path, dataset: dict) -> None:
     with pytest.raises(RecipeError, match="quantize must come after export"):
         quantize.apply(quantize.QuantizeConfig(), ctx)
     with pytest.raises(RecipeError, match="opset"):
-        quantize.settings_for(quantize.QuantizeConfig(target="tensorrt"), opset=12)
+        resolve_preset(quantize.QuantizeConfig(target="tensorrt"), opset=12)
 
 
 # ------------------------------------------------------------------ presets
@@ -317,7 +326,7 @@ def test_tensorrt_preset_symmetric_and_calibration_cache(
 
     cache = ctx.extra_files["calibration.cache"]
     assert cache.read_text().splitlines()[0] == "TRT-8601-EntropyCalibration2"
-    parsed = quantize.read_tensorrt_cache(cache)
+    parsed = read_tensorrt_cache(cache)
     used = {
         name: float(value)
         for name, value in (
@@ -343,11 +352,11 @@ def test_calibration_in_chunks_sees_every_frame(tmp_path: Path, dataset: dict, m
             models["logits"],
             [],
             augmented_model_path=str(tmp_path / f"{method}{chunked}.onnx"),
-            calibrate_method=quantize._METHODS[method],
-            extra_options=quantize.calibrator_options(CalibrationConfig(method=method)),
+            calibrate_method=CALIBRATION_METHODS[method],
+            extra_options=calibrator_options(CalibrationConfig(method=method)),
         )
         if chunked:
-            data = quantize.calibrate_in_chunks(calibrator, reader)
+            data = calibrate_in_chunks(calibrator, reader)
         else:
             calibrator.collect_data(reader)
             reader.rewind()
@@ -374,10 +383,10 @@ def test_sqnr_in_groups_equals_all_at_once(
     reader = FrameReader(str(models["logits"]), images)
 
     def sqnr(groups: int) -> dict:
-        monkeypatch.setattr(quantize, "SQNR_GROUPS", groups)
+        monkeypatch.setattr(sensitivity, "SQNR_GROUPS", groups)
         work = tmp_path / f"sqnr{groups}"
         work.mkdir()
-        result = quantize.activation_sqnr(models["logits"], ctx.onnx_path, reader, work, 2)
+        result = sensitivity.activation_sqnr(models["logits"], ctx.onnx_path, reader, work, 2)
         assert not list(work.iterdir())  # its augmented graphs are removed
         return result
 
@@ -390,13 +399,13 @@ def test_sqnr_in_groups_equals_all_at_once(
 
 
 def test_tensorrt_cache_format(tmp_path: Path) -> None:
-    path = quantize.write_tensorrt_cache(
+    path = write_tensorrt_cache(
         {"input:0": 1.0, "x": 127.0 / 128.0}, tmp_path / "c.cache", "10.14.1"
     )
     lines = path.read_text().splitlines()
     assert lines[0] == "TRT-101401-EntropyCalibration2"
     assert "input:0: 3c010204" in lines  # float32 bits of 1/127, big-endian hex
-    assert quantize.read_tensorrt_cache(path) == pytest.approx({"input:0": 1.0, "x": 127 / 128})
+    assert read_tensorrt_cache(path) == pytest.approx({"input:0": 1.0, "x": 127 / 128})
 
 
 # ------------------------------------------------------------------ accuracy budget

@@ -4,91 +4,67 @@ The float graph is pre-processed (shape inference, basic fusions), optionally eq
 and bias-corrected, calibrated once on stratified train frames, then quantized in QDQ format.
 QDQ rather than QOperator because every consumer reads it: onnxruntime fuses it into int8
 kernels, TensorRT and OpenVINO take explicit Q/DQ as their quantization recipe. What the targets
-need differs, hence presets:
+need differs, hence presets (``quantization.presets``). The int8 graph is scored against the
+float ONNX graph; with ``accuracy`` set, the budget (``quantization.budget``), fitted on val and
+reported on the eval split, keeps the most sensitive nodes in float until it holds. Node names
+(for ``exclude`` too) are those of the graph after ``quant_pre_process``, i.e. the export's names.
 
-- ``onnxruntime``: int8 weights stored as int8 initializers (the file shrinks ~4×), per-channel,
-  onnxruntime's own defaults otherwise (asymmetric activations).
-- ``tensorrt``: symmetric int8 activations and weights (TensorRT rejects non-zero zero points),
-  one Q→DQ pair per consumer, weights kept in float behind their own Q→DQ pair, float biases,
-  Q/DQ on the residual Add inputs, nothing quantized at the Softmax/ArgMax, opset ≥ 13
-  (per-channel DQ needs the ``axis`` attribute).
-- ``openvino``: QDQ with symmetric int8 weights (what its int8 kernels use).
-
-The int8 graph is always scored against the float ONNX graph (not the PyTorch reference: the
-question is what quantization itself cost). With ``accuracy`` set, while the budget is missed on
-frames of ``accuracy.split`` (val) the most sensitive nodes are kept in float, a batch at a time,
-and the step fails with the numbers if ``max_excluded`` nodes are not enough. The search is
-fitted on val and the result then scored on the eval split, which no search saw: a budget chosen
-and judged on the same frames reports the frames' luck, not the quantization's cost. Node names (for
-``exclude`` too) are those of the graph after ``quant_pre_process``, i.e. the export's names.
+This module is the recipe's side: the config and the order of the phases. The mechanisms live in
+``cmsnet_export.quantization``.
 """
 
 from __future__ import annotations
 
-import contextlib
-import copy
-import fnmatch
-import io
-import itertools
-import math
 import re
 import shutil
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 import onnx
-from onnx import numpy_helper
-from onnxruntime.quantization import (
-    CalibrationMethod,
-    QuantFormat,
-    QuantType,
-    create_calibrator,
-    quantize_static,
-)
-from onnxruntime.quantization import qdq_loss_debug as qdq_debug
-from onnxruntime.quantization.calibrate import save_tensors_data
-from onnxruntime.quantization.quant_utils import DEQUANT_OUTPUT_SUFFIX, QUANT_INPUT_SUFFIX
-from onnxruntime.quantization.registry import QDQRegistry, QLinearOpsRegistry
 from onnxruntime.quantization.shape_inference import quant_pre_process
 from pydantic import Field, field_validator, model_validator
 
 from ..artefact_metadata import Calibration, update_metadata
-from ..data.kamino import spread
+from ..data.kamino import Frame
 from ..errors import RecipeError
-from ..metrics import HEADLINE_CLASSES, ConfusionMatrix, scores
-from ..runtimes import OrtPredictor
+from ..quantization.bias_correction import measure_bias_corrections
+from ..quantization.budget import fit_frames, keep_nodes_in_float, score_on_eval
+from ..quantization.calibration import FrameReader, select_calibration_frames, tag_counts
+from ..quantization.equalize import equalize as cross_layer_equalize
+from ..quantization.notes import exclusion_list, rounded_rows, step_notes, summary_line
+from ..quantization.presets import TargetPreset, resolve_preset
+from ..quantization.qdq_graph import (
+    drop_unused_opsets,
+    match_nodes,
+    opset_version,
+    qdq_summary,
+    stem_convs,
+)
+from ..quantization.quantizer import QdqQuantizer
+from ..quantization.sensitivity import (
+    SQNR_FRAMES,
+    activation_sqnr,
+    rank_nodes,
+    weight_sqnr,
+    worst_tensors,
+)
+from ..quantization.tensorrt import tensor_amax, write_dynamic_range, write_tensorrt_cache
 from .base import StepConfig, StepContext, StepResult
-from .bias_correction import apply_bias_corrections, fake_quantize, measure_bias_corrections
-from .calibration import CalibrationConfig, FrameReader, select_calibration_frames, tag_counts
-from .equalize import equalize as cross_layer_equalize
-from .float_islands import keep_float_islands
 
-#: Calibration frames the per-tensor SQNR is measured on, one at a time: a couple of frames rank
-#: tensors as well as many.
-SQNR_FRAMES = 2
-#: Groups each frame's saved activations are split into, one pass per group. All of them at once
-#: is ~0.6 GB float + ~1.5 GB for the QDQ graph's pre/post pairs for CM3 at 483×769, four times
-#: that for CM0 at OS8 (its recipe peaked at 5.5 GB RSS).
-SQNR_GROUPS = 4
-#: The suffixes ``qdq_loss_debug`` names tensors with (its own constants: a rename there fails
-#: here loudly instead of silently saving nothing).
-_SAVED = qdq_debug._TENSOR_SAVE_POSTFIX
-_QDQ_SUFFIXES = (QUANT_INPUT_SUFFIX, qdq_debug._POST_QDQ_POSTFIX1, DEQUANT_OUTPUT_SUFFIX)
-#: Ops never quantized for TensorRT: its QDQ Softmax must be symmetric (onnxruntime's is not)
-#: and ArgMax outputs indices; both stay in float/int.
-TENSORRT_FLOAT_OPS = frozenset({"Softmax", "ArgMax"})
-#: onnxruntime's registered QDQ/QLinear ops: what ``quantize_static`` quantizes by default.
-DEFAULT_OPS = sorted(set(QLinearOpsRegistry) | set(QDQRegistry))
-#: Node kinds that carry weights (their weight SQNR counts in the sensitivity ranking).
-WEIGHTED_OPS = frozenset({"Conv", "ConvTranspose", "Gemm", "MatMul"})
-_METHODS = {
-    "minmax": CalibrationMethod.MinMax,
-    "entropy": CalibrationMethod.Entropy,
-    "percentile": CalibrationMethod.Percentile,
-}
+
+class CalibrationConfig(StepConfig):
+    frames: int = Field(32, ge=1, description="how many calibration frames to use")
+    split: str = Field("train", description="split to draw them from (never the eval split)")
+    stratify: Literal["condition", "none"] = Field(
+        "condition", description="condition: equal share per day/evening/night/rain/dusty/unpaved"
+    )
+    seed: int = 0
+    method: Literal["minmax", "entropy", "percentile"] = "minmax"
+    percentile: float = Field(
+        99.999, gt=0.0, le=100.0, description="kept range for method: percentile"
+    )
 
 
 class AccuracyConfig(StepConfig):
@@ -163,619 +139,6 @@ class QuantizeConfig(StepConfig):
         return self
 
 
-@dataclass
-class Settings:
-    """What a preset resolves to: the arguments handed to ``quantize_static``."""
-
-    op_types: list[str]
-    activation_type: QuantType
-    weight_type: QuantType
-    activation_symmetric: bool
-    weight_symmetric: bool
-    extra_options: dict[str, Any] = field(default_factory=dict)
-    float_stem: bool = False
-
-
-def settings_for(config: QuantizeConfig, opset: int) -> Settings:
-    """Resolve the target preset plus the explicit overrides."""
-    act = QuantType.QInt8 if config.activation_type == "int8" else QuantType.QUInt8  # None: uint8
-    if config.target == "tensorrt":
-        if opset < 13:
-            raise RecipeError(
-                f"quantize target tensorrt needs opset ≥ 13 (per-channel QDQ), the graph is "
-                f"opset {opset}: export with opset 13 or later"
-            )
-        return Settings(
-            op_types=[op for op in DEFAULT_OPS if op not in TENSORRT_FLOAT_OPS],
-            activation_type=QuantType.QInt8,
-            weight_type=QuantType.QInt8,
-            activation_symmetric=True,
-            weight_symmetric=True,
-            extra_options={
-                "ActivationSymmetric": True,
-                "WeightSymmetric": True,
-                "DedicatedQDQPair": True,
-                "AddQDQPairToWeight": True,
-                # TensorRT wants float biases (it folds them itself), not int32 behind a DQ
-                "QuantizeBias": False,
-                "QDQOpTypePerChannelSupportToAxis": {"Conv": 0, "ConvTranspose": 1},
-            },
-            float_stem=bool(config.float_stem),
-        )
-    act_sym = (
-        bool(config.activation_symmetric) if config.activation_symmetric is not None else False
-    )
-    weight_sym = config.weight_symmetric if config.weight_symmetric is not None else True
-    return Settings(
-        op_types=list(DEFAULT_OPS),
-        activation_type=act,
-        weight_type=QuantType.QInt8,
-        activation_symmetric=act_sym,
-        weight_symmetric=weight_sym,
-        extra_options={"ActivationSymmetric": act_sym, "WeightSymmetric": weight_sym},
-        float_stem=(
-            config.float_stem if config.float_stem is not None else config.target == "onnxruntime"
-        ),
-    )
-
-
-# ------------------------------------------------------------------ TensorRT calibration cache
-
-
-def tensorrt_version_number(version: str) -> int:
-    """TensorRT's own version integer, what the cache header carries (``NV_TENSORRT_VERSION``):
-    major·1000 + minor·100 + patch up to TensorRT 9 (8.6.1 → 8601, 7.1.3 → 7103), major·10000 +
-    minor·100 + patch from TensorRT 10 on (10.14.1 → 101401)."""
-    major, minor, patch = (int(p) for p in version.split(".")[:3])
-    return major * (10000 if major >= 10 else 1000) + minor * 100 + patch
-
-
-def write_tensorrt_cache(
-    amax: dict[str, float],
-    path: Path,
-    version: str = "8.6.1",
-    calibrator: str = "EntropyCalibration2",
-) -> Path:
-    """Write a native TensorRT calibration cache (``trtexec --calib``, ``readCalibrationCache``).
-
-    Format: a header ``TRT-<version number>-<calibrator>``, then ``tensor: hex`` per tensor where
-    hex is the IEEE-754 bit pattern of the float32 scale amax/127, as TensorRT writes it. The
-    header names EntropyCalibration2 whatever method measured the ranges, because that is the
-    calibrator ``trtexec --calib`` builds with, and TensorRT ignores a cache whose header names
-    another calibrator or version (caches are version-bound, so the version is configurable).
-    """
-    lines = [f"TRT-{tensorrt_version_number(version)}-{calibrator}"]
-    for name in sorted(amax):
-        scale = float(amax[name]) / 127.0
-        bits = struct.unpack(">I", struct.pack(">f", scale))[0]
-        lines.append(f"{name}: {bits:08x}")
-    path.write_text("\n".join(lines) + "\n")
-    return path
-
-
-def read_tensorrt_cache(path: str | Path) -> dict[str, float]:
-    """amax per tensor from a native TensorRT calibration cache (inverse of the writer)."""
-    text = Path(path).read_text().splitlines()
-    if not text or not text[0].startswith("TRT-"):
-        raise RecipeError("not a TensorRT calibration cache (no TRT-… header)", path)
-    out: dict[str, float] = {}
-    for line_no, line in enumerate(text[1:], start=2):
-        if not line.strip():
-            continue
-        name, sep, value = line.rpartition(":")
-        if not sep:
-            raise RecipeError(f"line {line_no}: expected 'tensor: hex'", path)
-        bits = int(value.strip(), 16)
-        scale = struct.unpack(">f", struct.pack(">I", bits))[0]
-        out[name.strip()] = scale * 127.0
-    return out
-
-
-def write_dynamic_range(amax: dict[str, float], path: Path) -> Path:
-    """``name: amax`` per line, for TensorRT's ``setDynamicRange`` path (its INT8 API sample)."""
-    path.write_text("".join(f"{name}: {amax[name]!r}\n" for name in sorted(amax)))
-    return path
-
-
-def calibrator_options(calibration: CalibrationConfig) -> dict[str, Any]:
-    """Options for onnxruntime's ``create_calibrator``.
-
-    Entropy: 1024 histogram bins for 128 quantized bins, so the KL search can clip down to 1/8
-    of the observed max. TensorRT uses 2048, but onnxruntime's threshold search is pure Python
-    and cost ~0.5 s per tensor at 2048 vs ~0.2 s at 1024 on this CPU (whatever the resolution).
-    """
-    if calibration.method == "entropy":
-        return {"num_bins": 1024, "num_quantized_bins": 128}
-    if calibration.method == "percentile":
-        return {"num_bins": 2048, "percentile": calibration.percentile}
-    return {}
-
-
-#: Frames per ``collect_data`` call. onnxruntime's histogram calibrators (entropy, percentile)
-#: keep every activation of every frame they are given until the call ends: ~0.56 GB per CM3
-#: frame at 483×769, so 32 frames in one call peaked at 17.7 GB RSS. Their collector merges
-#: histograms across calls (min–max merges ranges), so feeding a few frames per call bounds the
-#: memory at the cost of onnxruntime's re-binning when a later chunk widens a range.
-CALIBRATION_CHUNK = 2
-
-
-def calibrate_in_chunks(calibrator: Any, reader: FrameReader) -> Any:
-    """The ranges ``calibrator`` computes from ``reader``'s frames, fed ``CALIBRATION_CHUNK`` at a
-    time (onnxruntime's ``TensorsData``)."""
-    with contextlib.redirect_stdout(io.StringIO()):  # its progress prints, once per call
-        for start in range(0, len(reader), CALIBRATION_CHUNK):
-            calibrator.collect_data(reader.subset(start, start + CALIBRATION_CHUNK))
-        reader.rewind()
-        return calibrator.compute_data()
-
-
-def tensor_amax(
-    model_path: Path,
-    reader: FrameReader,
-    calibration: CalibrationConfig,
-    workdir: Path,
-) -> dict[str, float]:
-    """max(|min|, |max|) of every float tensor of ``model_path`` over the reader's frames."""
-    calibrator = create_calibrator(
-        model_path,
-        [],  # every node's tensors: TensorRT wants a range for each one
-        augmented_model_path=str(workdir / "trt_augmented.onnx"),
-        calibrate_method=_METHODS[calibration.method],
-        extra_options=calibrator_options(calibration),
-    )
-    data = calibrate_in_chunks(calibrator, reader)
-    amax = {}
-    for name, td in data.data.items():
-        lo, hi = (float(np.asarray(v).reshape(-1)[0]) for v in td.range_value)
-        amax[name] = max(abs(lo), abs(hi))
-    return amax
-
-
-# ------------------------------------------------------------------ graph facts
-
-
-def _opset(model: onnx.ModelProto) -> int:
-    return next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), 0)
-
-
-def _inits(model: onnx.ModelProto) -> dict[str, onnx.TensorProto]:
-    return {i.name: i for i in model.graph.initializer}
-
-
-def qdq_summary(model: onnx.ModelProto) -> dict[str, Any]:
-    """Scales and zero points of a QDQ graph, split into activations, weights and biases."""
-    inits = _inits(model)
-    producers = {o: n for n in model.graph.node for o in n.output}
-    groups: dict[str, dict[str, list]] = {
-        k: {"scales": [], "zero_points": []} for k in ("activations", "weights", "biases")
-    }
-    seen: set[tuple[str, str]] = set()
-    for node in model.graph.node:
-        if node.op_type not in ("QuantizeLinear", "DequantizeLinear"):
-            continue
-        src = node.input[0]
-        if (
-            node.op_type == "DequantizeLinear"
-            and src in producers
-            and (producers[src].op_type == "QuantizeLinear")
-        ):
-            continue  # the Q of this pair already counted the tensor
-        if src in inits:
-            dtype = inits[src].data_type
-            kind = "biases" if dtype == onnx.TensorProto.INT32 else "weights"
-            if node.op_type == "QuantizeLinear" and ("bias" in src.lower()):
-                kind = "biases"
-        else:
-            kind = "activations"
-        key = (node.input[1], node.input[2] if len(node.input) > 2 else "")
-        if key in seen:
-            continue
-        seen.add(key)
-        scale = numpy_helper.to_array(inits[node.input[1]]) if node.input[1] in inits else None
-        zp = (
-            numpy_helper.to_array(inits[node.input[2]])
-            if len(node.input) > 2 and node.input[2] in inits
-            else np.zeros(1, dtype=np.int8)
-        )
-        if scale is not None:
-            groups[kind]["scales"].extend(np.asarray(scale, dtype=np.float64).reshape(-1).tolist())
-            groups[kind]["zero_points"].extend(np.asarray(zp).reshape(-1).tolist())
-    out: dict[str, Any] = {}
-    for kind, g in groups.items():
-        s = np.asarray(g["scales"])
-        out[kind] = {
-            "count": int(s.size),
-            "scale_min": float(s.min()) if s.size else None,
-            "scale_median": float(np.median(s)) if s.size else None,
-            "scale_max": float(s.max()) if s.size else None,
-            "zero_points_all_zero": bool(all(z == 0 for z in g["zero_points"])),
-        }
-    return out
-
-
-def stem_convs(model: onnx.ModelProto, max_channels: int = 4) -> list[str]:
-    """Convs that read at most ``max_channels`` channels: the stem on the RGB image."""
-    inits = _inits(model)
-    return [
-        n.name
-        for n in model.graph.node
-        if n.op_type == "Conv"
-        and len(n.input) > 1
-        and n.input[1] in inits
-        and len(inits[n.input[1]].dims) == 4
-        and inits[n.input[1]].dims[1] <= max_channels
-        and all(a.name != "group" or a.i == 1 for a in n.attribute)
-    ]
-
-
-def _matches(patterns: list[str], names: list[str]) -> tuple[list[str], list[str]]:
-    """(node names matched by any pattern, patterns that matched nothing)."""
-    matched: list[str] = []
-    unused: list[str] = []
-    for pattern in patterns:
-        hits = [n for n in names if n == pattern or fnmatch.fnmatchcase(n, pattern)]
-        if not hits:
-            unused.append(pattern)
-        matched.extend(h for h in hits if h not in matched)
-    return matched, unused
-
-
-# ------------------------------------------------------------------ sensitivity
-
-
-def _sqnr(signal_sq: float, noise_sq: float) -> float:
-    eps = float(np.finfo(np.float32).eps)
-    return 20.0 * math.log10(max(math.sqrt(signal_sq), eps) / max(math.sqrt(noise_sq), eps))
-
-
-def _folded_activations(
-    float_model: onnx.ModelProto, qdq_model: onnx.ModelProto
-) -> dict[str, tuple[float, float]]:
-    """Relu/Clip outputs whose node onnxruntime folded into the upstream Q/DQ, with bounds.
-
-    With asymmetric activations the quantizer deletes a Relu/Clip and lets the Q's range do the
-    clipping, so the "pre-QDQ" value of that tensor in the int8 graph is the raw conv output.
-    Comparing it with the post-QDQ value would count the ReLU itself as quantization noise
-    (a meaningless ~3 dB), so the activation is applied to the pre-QDQ value first.
-    """
-    kept = {n.name for n in qdq_model.graph.node}
-    inits = _inits(float_model)
-
-    def const(name: str, default: float) -> float:
-        if name and name in inits:
-            return float(numpy_helper.to_array(inits[name]).reshape(-1)[0])
-        return default
-
-    out = {}
-    for node in float_model.graph.node:
-        if node.name in kept or node.op_type not in ("Relu", "Clip"):
-            continue
-        if node.op_type == "Relu":
-            out[node.output[0]] = (0.0, math.inf)
-        else:
-            lo = const(node.input[1], -math.inf) if len(node.input) > 1 else -math.inf
-            hi = const(node.input[2], math.inf) if len(node.input) > 2 else math.inf
-            out[node.output[0]] = (lo, hi)
-    return out
-
-
-def _flat(values: list[np.ndarray]) -> np.ndarray:
-    arrays = [np.ravel(a).astype(np.float32, copy=False) for a in values]
-    return arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
-
-
-def _activation(name: str) -> str:
-    """The activation a QDQ graph's tensor belongs to (its name without Q/DQ suffixes)."""
-    for suffix in _QDQ_SUFFIXES:
-        if name.endswith(suffix):
-            return name[: -len(suffix)]
-    return name
-
-
-def _saved_subset(augmented: onnx.ModelProto, keep: set[str], path: Path) -> Path:
-    """``augmented`` saving only the activations in ``keep`` (plus its own outputs)."""
-    model = copy.deepcopy(augmented)
-    saved = {o.name for o in model.graph.output if o.name.endswith(_SAVED)}
-    drop = {n for n in saved if _activation(n[: -len(_SAVED)]) not in keep}
-    outputs = [o for o in model.graph.output if o.name not in drop]
-    nodes = [n for n in model.graph.node if not set(n.output) & drop]
-    del model.graph.output[:], model.graph.node[:]
-    model.graph.output.extend(outputs)
-    model.graph.node.extend(nodes)
-    onnx.save(model, str(path))
-    return path
-
-
-def activation_sqnr(
-    float_path: Path, qdq_path: Path, reader: FrameReader, workdir: Path, frames: int
-) -> dict[str, dict[str, float]]:
-    """Per-tensor SQNR (dB) of a QDQ graph, with onnxruntime's ``qdq_loss_debug`` helpers.
-
-    ``sqnr_db`` is the tensor's own quantization noise (value before vs after its Q→DQ in the
-    int8 graph); ``xmodel_sqnr_db`` compares the int8 graph's value with the float graph's, so it
-    includes everything upstream. Frames are run one at a time and the norms summed, and each
-    frame's activations are saved ``SQNR_GROUPS`` groups at a time (one pass per group): the
-    memory is that of one group of one frame's tensors, whatever the resolution.
-    """
-    float_aug, qdq_aug = workdir / "sqnr_float.onnx", workdir / "sqnr_qdq.onnx"
-    qdq_debug.modify_model_output_intermediate_tensors(str(float_path), str(float_aug))
-    qdq_debug.modify_model_output_intermediate_tensors(str(qdq_path), str(qdq_aug))
-    folded = _folded_activations(
-        onnx.load(str(float_path)), onnx.load(str(qdq_path), load_external_data=False)
-    )
-    float_model, qdq_model = onnx.load(str(float_aug)), onnx.load(str(qdq_aug))
-    activations = list(
-        dict.fromkeys(
-            _activation(o.name[: -len(_SAVED)])
-            for o in qdq_model.graph.output
-            if o.name.endswith(_SAVED)
-        )
-    )
-    size = -(-len(activations) // SQNR_GROUPS)
-    groups = []
-    for g in range(0, len(activations), size):
-        keep = set(activations[g : g + size])
-        groups.append(
-            (
-                _saved_subset(float_model, keep, workdir / f"sqnr_float_{g}.onnx"),
-                _saved_subset(qdq_model, keep, workdir / f"sqnr_qdq_{g}.onnx"),
-            )
-        )
-    del float_model, qdq_model
-    sums: dict[str, list[float]] = {}
-    for i, (float_group, qdq_group) in itertools.product(range(min(frames, len(reader))), groups):
-        one = reader.subset(i, i + 1)
-        float_acts = qdq_debug.collect_activations(str(float_group), one)
-        one.rewind()
-        qdq_acts = qdq_debug.collect_activations(str(qdq_group), one)
-        matching = qdq_debug.create_activation_matching(qdq_acts, float_acts)
-        for name, match in matching.items():
-            pre = _flat(match["pre_qdq"])
-            post = _flat(match["post_qdq"])
-            if name in folded:
-                pre = np.clip(pre, *folded[name])
-            acc = sums.setdefault(name, [0.0, 0.0, 0.0, 0.0])
-            diff = pre - post
-            acc[0] += float(np.dot(pre, pre))
-            acc[1] += float(np.dot(diff, diff))
-            if match.get("float"):
-                ref = _flat(match["float"])
-                if ref.shape == post.shape:
-                    diff = ref - post
-                    acc[2] += float(np.dot(ref, ref))
-                    acc[3] += float(np.dot(diff, diff))
-        del float_acts, qdq_acts, matching
-    for path in (float_aug, qdq_aug, *itertools.chain.from_iterable(groups)):
-        path.unlink(missing_ok=True)
-    return {
-        name: {
-            "sqnr_db": _sqnr(a[0], a[1]),
-            **({"xmodel_sqnr_db": _sqnr(a[2], a[3])} if a[2] > 0 else {}),
-        }
-        for name, a in sums.items()
-    }
-
-
-def weight_sqnr(
-    model: onnx.ModelProto, nodes: list[onnx.NodeProto], per_channel: bool, symmetric: bool
-) -> dict[str, float]:
-    """SQNR (dB) of each weighted node's int8-rounded weight, keyed by the weight's name."""
-    inits = _inits(model)
-    out = {}
-    for node in nodes:
-        if node.op_type not in WEIGHTED_OPS or len(node.input) < 2 or node.input[1] not in inits:
-            continue
-        w = numpy_helper.to_array(inits[node.input[1]])
-        if w.ndim < 2:
-            continue
-        axis = 1 if node.op_type in ("ConvTranspose", "MatMul") else 0
-        q = fake_quantize(w, per_channel and node.op_type != "MatMul", symmetric, axis=axis)
-        out[node.input[1]] = qdq_debug.compute_signal_to_quantization_noice_ratio(w, q)
-    return out
-
-
-def rank_nodes(
-    model: onnx.ModelProto,
-    candidates: list[onnx.NodeProto],
-    act: dict[str, dict[str, float]],
-    weights: dict[str, float],
-) -> list[dict[str, Any]]:
-    """Quantized nodes ordered by sensitivity, the lowest SQNR first.
-
-    A node's SQNR is the worst over the tensors quantized for it: its weight, its activation
-    inputs and its outputs. Keeping a node in float removes the rounding of its weights and,
-    where no neighbour asks for them, the Q/DQ of its inputs and outputs. A Conv followed by a
-    removable Relu/Clip is judged by the activation's output too, since onnxruntime folds the
-    activation into the Conv's output quantization.
-    """
-    consumers: dict[str, list[onnx.NodeProto]] = {}
-    for n in model.graph.node:
-        for name in n.input:
-            consumers.setdefault(name, []).append(n)
-    ranked: list[dict[str, Any]] = []
-    for node in candidates:
-        parts: list[tuple[float, str]] = []
-        if len(node.input) > 1 and node.input[1] in weights:
-            parts.append((weights[node.input[1]], f"weight {node.input[1]}"))
-        outputs = [*node.input[:1], *node.output]
-        for out in node.output:
-            follow = consumers.get(out, [])
-            if len(follow) == 1 and follow[0].op_type in ("Relu", "Clip"):
-                outputs.extend(follow[0].output)
-        for out in outputs:
-            if out in act:
-                parts.append((act[out]["sqnr_db"], f"activation {out}"))
-        if not parts:
-            continue
-        value, source = min(parts)
-        ranked.append({"node": node.name, "op": node.op_type, "sqnr_db": value, "worst": source})
-    ranked.sort(key=lambda r: r["sqnr_db"])
-    return ranked
-
-
-# ------------------------------------------------------------------ accuracy
-
-
-@dataclass
-class _Measurement:
-    """One model's scores on the eval frames, overall and per condition, and its labels."""
-
-    overall: Any
-    per_condition: dict[str, Any]
-    predictions: list[np.ndarray]
-
-    @property
-    def miou(self) -> float | None:
-        return self.overall.miou
-
-    @property
-    def miou_headline(self) -> float | None:
-        return self.overall.miou_headline
-
-
-def _scores(
-    predictor: OrtPredictor,
-    frames: list[Any],
-    images: np.ndarray,
-    labels: np.ndarray,
-    names: list[str],
-) -> _Measurement:
-    cm = ConfusionMatrix(len(names))
-    by_tag: dict[str, ConfusionMatrix] = {}
-    predictions = []
-    for i, frame in enumerate(frames):
-        pred = predictor(images[i : i + 1])[0]
-        cm.update(labels[i], pred)
-        for tag in frame.tags:
-            by_tag.setdefault(tag, ConfusionMatrix(len(names))).update(labels[i], pred)
-        predictions.append(pred.astype(np.uint8))
-    return _Measurement(
-        overall=scores(cm, names, HEADLINE_CLASSES),
-        per_condition={t: scores(m, names, HEADLINE_CLASSES) for t, m in sorted(by_tag.items())},
-        predictions=predictions,
-    )
-
-
-def _agreement(reference: _Measurement, candidate: _Measurement) -> float:
-    same = sum(
-        int((a == b).sum())
-        for a, b in zip(reference.predictions, candidate.predictions, strict=True)
-    )
-    return same / max(1, sum(p.size for p in reference.predictions))
-
-
-def _worst_condition(reference: _Measurement, candidate: _Measurement) -> tuple[str, float]:
-    drops = [
-        (tag, 100.0 * (ref.miou - candidate.per_condition[tag].miou))
-        for tag, ref in reference.per_condition.items()
-        if ref.miou is not None and candidate.per_condition[tag].miou is not None
-    ]
-    return max(drops, key=lambda d: d[1], default=("none", 0.0))
-
-
-def _violations(acc: AccuracyConfig, reference: _Measurement, current: _Measurement) -> list[str]:
-    """Every part of the accuracy budget the quantized model misses, worded for the user."""
-    out = []
-    drop = _drop_pp(reference, current)
-    if drop > acc.max_miou_drop:
-        out.append(f"mIoU drop {drop:.3f} pp > {acc.max_miou_drop} pp")
-    if acc.max_condition_drop is not None:
-        tag, worst = _worst_condition(reference, current)
-        if worst > acc.max_condition_drop:
-            out.append(f"{tag} drop {worst:.3f} pp > {acc.max_condition_drop} pp")
-    if acc.min_pixel_agreement is not None:
-        agreement = _agreement(reference, current)
-        if agreement < acc.min_pixel_agreement:
-            out.append(f"pixel agreement {agreement:.4%} < {acc.min_pixel_agreement:.2%}")
-    return out
-
-
-def _round_record(excluded: int, reference: _Measurement, current: _Measurement) -> dict[str, Any]:
-    tag, worst = _worst_condition(reference, current)
-    return {
-        "excluded": excluded,
-        "miou_drop_pp": _drop_pp(reference, current),
-        "worst_condition": tag,
-        "worst_condition_drop_pp": worst,
-        "pixel_agreement": _agreement(reference, current),
-    }
-
-
-def _drop_pp(reference: Any, candidate: Any) -> float:
-    if reference.miou is None or candidate.miou is None:
-        raise RecipeError("quantize.accuracy: no class present in the eval frames; no mIoU")
-    return (reference.miou - candidate.miou) * 100.0
-
-
-# ------------------------------------------------------------------ the step
-
-
-@dataclass
-class _Run:
-    """Everything one quantization attempt needs, so the fallback loop can repeat it."""
-
-    model: onnx.ModelProto  # pre-processed (+ equalized) float graph
-    corrections: dict[str, np.ndarray]
-    reader: FrameReader
-    settings: Settings
-    config: QuantizeConfig
-    tmp: Path
-    out: Path
-
-    @property
-    def ranges(self) -> Path:
-        return self.tmp / "ranges.json"
-
-    def calibrate(self, source: Path) -> None:
-        """Measure the activation ranges once, in onnxruntime's JSON calibration cache.
-
-        Done here rather than inside ``quantize_static`` because ``quantize_static`` passes no
-        histogram size to its calibrators, and onnxruntime's entropy default (128 bins for 128
-        quantized bins) can only ever return the full min–max range. Every fallback round then
-        reuses the file.
-        """
-        calibrator = create_calibrator(
-            source,
-            self.settings.op_types,
-            augmented_model_path=str(self.tmp / "calibration_augmented.onnx"),
-            calibrate_method=_METHODS[self.config.calibration.method],
-            extra_options=calibrator_options(self.config.calibration),
-        )
-        save_tensors_data(calibrate_in_chunks(calibrator, self.reader), self.ranges)
-
-    def quantize(self, excluded: list[str]) -> Path:
-        source = self.tmp / "float_input.onnx"
-        model = (
-            apply_bias_corrections(self.model, self.corrections, skip=excluded)
-            if self.corrections
-            else self.model
-        )
-        onnx.save(model, str(source))
-        if not self.ranges.exists():
-            self.calibrate(source)
-        self.reader.rewind()
-        quantize_static(
-            str(source),
-            str(self.out),
-            self.reader,
-            quant_format=QuantFormat.QDQ,
-            op_types_to_quantize=self.settings.op_types,
-            per_channel=self.config.per_channel,
-            activation_type=self.settings.activation_type,
-            weight_type=self.settings.weight_type,
-            nodes_to_exclude=list(excluded),
-            calibrate_method=_METHODS[self.config.calibration.method],
-            extra_options=self.settings.extra_options,
-            calibration_cache_path=str(self.ranges),  # measured by calibrate()
-        )
-        self.reader.rewind()
-        if self.config.target != "tensorrt":
-            quantized = onnx.load(str(self.out))
-            if keep_float_islands(quantized):
-                onnx.save(quantized, str(self.out))
-        return source
-
-
 def apply(config: QuantizeConfig, ctx: StepContext) -> StepResult:
     if ctx.onnx_path is None:
         raise RecipeError("quantize must come after export (there is no ONNX graph yet)")
@@ -792,15 +155,39 @@ def apply(config: QuantizeConfig, ctx: StepContext) -> StepResult:
 
 
 def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) -> StepResult:
+    """The phases in order; each adds its checks in the order report.json lists them."""
     checks: dict[str, Any] = {"target": config.target}
-    settings = settings_for(config, _opset(onnx.load(str(source), load_external_data=False)))
-
-    # 1. calibration and fitting frames (selected before any heavy work: a bad split fails fast)
-    all_frames = ctx.data.frames if ctx.data is not None else []
-    fit_frames = _fit_frames(config.accuracy, ctx)
-    selected = select_calibration_frames(
-        all_frames, [*ctx.eval_frames, *fit_frames], config.calibration
+    preset = resolve_preset(config, opset_version(onnx.load(str(source), load_external_data=False)))
+    fit = fit_frames(config.accuracy, ctx)  # before any heavy work: a bad split fails fast
+    calib_frames, calib_images = _calibration_frames(config, ctx, fit, checks)
+    graph = _prepare(config, ctx, source, tmp, preset, calib_images, checks)
+    out = ctx.workdir / "model.int8.onnx"
+    quantizer = QdqQuantizer(graph.model, graph.corrections, graph.reader, preset, config, tmp, out)
+    ctx.log(
+        f"quantize: {config.calibration.method} calibration on {len(calib_frames)} frame(s), "
+        "then int8 QDQ"
     )
+    quantizer.quantize(graph.excluded)
+    act, wts = _sensitivity(config, ctx, graph, quantizer, checks)
+    auto = _accuracy(config, ctx, source, fit, graph, quantizer, act, wts, checks)
+    checks["excluded"] = exclusion_list(config, graph.node_names, graph.stem, auto)
+    _finish(config, out, source, len(calib_frames), graph, checks)
+    float_onnx = ctx.float_onnx_path or source
+    if config.tensorrt_calibration_cache:
+        _tensorrt_files(config, ctx, float_onnx, graph.reader, tmp, checks)
+    ctx.onnx_path = out
+    ctx.precision = "int8"
+    ctx.notes.extend(step_notes(config, preset, out, float_onnx, checks))
+    kept = len(graph.excluded) + len(auto)
+    return StepResult(summary=summary_line(config, len(calib_frames), kept, checks), checks=checks)
+
+
+def _calibration_frames(
+    config: QuantizeConfig, ctx: StepContext, fit: list[Frame], checks: dict[str, Any]
+) -> tuple[list[Frame], np.ndarray]:
+    """The calibration frames and their images: never an eval frame nor one the budget fits on."""
+    all_frames = ctx.data.frames if ctx.data is not None else []
+    selected = select_calibration_frames(all_frames, [*ctx.eval_frames, *fit], config.calibration)
     calib_frames, calib_images, _ = ctx.load(selected)
     if len(calib_frames) < config.calibration.frames:
         ctx.log(
@@ -820,8 +207,32 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
             else {}
         ),
     }
+    return calib_frames, calib_images
 
-    # 2. pre-processing (+ CLE, + bias correction)
+
+@dataclass
+class _FloatGraph:
+    """The float graph the quantizer starts from, and what the recipe keeps out of int8."""
+
+    model: onnx.ModelProto  # pre-processed (+ equalized)
+    reader: FrameReader
+    node_names: list[str]
+    stem: list[str]  # kept in float by the preset
+    excluded: list[str]  # quantize.exclude's nodes, then the stem
+    quantized_nodes: list[onnx.NodeProto]
+    corrections: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def _prepare(
+    config: QuantizeConfig,
+    ctx: StepContext,
+    source: Path,
+    tmp: Path,
+    preset: TargetPreset,
+    calib_images: np.ndarray,
+    checks: dict[str, Any],
+) -> _FloatGraph:
+    """Pre-processing, CLE, the recipe's exclusions (checked against the graph), bias correction."""
     pre = tmp / "preprocessed.onnx"
     quant_pre_process(str(source), str(pre))
     model = onnx.load(str(pre))
@@ -830,419 +241,151 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
         model, report = cross_layer_equalize(model)
         checks["equalization"] = {k: v for k, v in report.to_dict().items() if k != "details"}
     node_names = [n.name for n in model.graph.node]
-    user_excluded, unused = _matches(config.exclude, node_names)
+    excluded, unused = match_nodes(config.exclude, node_names)
     if unused:
         raise RecipeError(
             f"quantize.exclude: {', '.join(map(repr, unused))} match(es) no node of the graph "
             f"(node names look like {node_names[0]!r})"
         )
-    stem = [n for n in stem_convs(model) if n not in user_excluded] if settings.float_stem else []
-    user_excluded += stem
+    stem = [n for n in stem_convs(model) if n not in excluded] if preset.float_stem else []
+    excluded += stem
     quantized_nodes = [
-        n
-        for n in model.graph.node
-        if n.op_type in settings.op_types and n.name not in user_excluded
+        n for n in model.graph.node if n.op_type in preset.op_types and n.name not in excluded
     ]
-    corrections: dict[str, np.ndarray] = {}
+    graph = _FloatGraph(model, reader, node_names, stem, excluded, quantized_nodes)
     if config.bias_correction:
-        ctx.log(f"quantize: bias correction of {len(quantized_nodes)} node(s)")
-        corrections = measure_bias_corrections(
-            model,
-            reader,
-            [n.name for n in quantized_nodes if n.op_type == "Conv"],
-            per_channel=config.per_channel,
-            symmetric=settings.weight_symmetric,
-            threads=ctx.threads,
-        )
-        shifts = [float(np.abs(v).max()) for v in corrections.values()]
-        checks["bias_correction"] = {
-            "convs": len(corrections),
-            "max_abs_shift": max(shifts) if shifts else None,
-            "median_max_abs_shift": float(np.median(shifts)) if shifts else None,
-        }
+        graph.corrections = _bias_corrections(config, ctx, graph, preset, checks)
+    return graph
 
-    out = ctx.workdir / "model.int8.onnx"
-    run = _Run(model, corrections, reader, settings, config, tmp, out)
-    ctx.log(
-        f"quantize: {config.calibration.method} calibration on {len(calib_frames)} frame(s), "
-        "then int8 QDQ"
+
+def _bias_corrections(
+    config: QuantizeConfig,
+    ctx: StepContext,
+    graph: _FloatGraph,
+    preset: TargetPreset,
+    checks: dict[str, Any],
+) -> dict[str, np.ndarray]:
+    """The output shift each quantized conv's weight rounding causes, measured once on the
+    calibration frames; the quantizer applies them per attempt, skipping nodes kept in float."""
+    ctx.log(f"quantize: bias correction of {len(graph.quantized_nodes)} node(s)")
+    corrections = measure_bias_corrections(
+        graph.model,
+        graph.reader,
+        [n.name for n in graph.quantized_nodes if n.op_type == "Conv"],
+        per_channel=config.per_channel,
+        symmetric=preset.weight_symmetric,
+        threads=ctx.threads,
     )
-    float_input = run.quantize(user_excluded)
+    shifts = [float(np.abs(v).max()) for v in corrections.values()]
+    checks["bias_correction"] = {
+        "convs": len(corrections),
+        "max_abs_shift": max(shifts) if shifts else None,
+        "median_max_abs_shift": float(np.median(shifts)) if shifts else None,
+    }
+    return corrections
 
-    # 3. per-tensor SQNR (always reported; the ranking for the fallback)
-    ctx.log(
-        f"quantize: SQNR of every quantized tensor on {min(SQNR_FRAMES, len(calib_frames))} frame(s)"
+
+def _sensitivity(
+    config: QuantizeConfig,
+    ctx: StepContext,
+    graph: _FloatGraph,
+    quantizer: QdqQuantizer,
+    checks: dict[str, Any],
+) -> tuple[dict[str, dict[str, float]], dict[str, float]]:
+    """Per-tensor SQNR: always reported, and the ranking the budget keeps nodes in float by."""
+    frames = min(SQNR_FRAMES, len(graph.reader))
+    ctx.log(f"quantize: SQNR of every quantized tensor on {frames} frame(s)")
+    act = activation_sqnr(
+        quantizer.float_input, quantizer.out, graph.reader, quantizer.tmp, SQNR_FRAMES
     )
-    act = activation_sqnr(float_input, out, reader, tmp, SQNR_FRAMES)
-    wts = weight_sqnr(model, quantized_nodes, config.per_channel, settings.weight_symmetric)
-    rows: list[dict[str, Any]] = [{"tensor": k, "kind": "activation", **v} for k, v in act.items()]
-    worst = sorted(
-        rows + [{"tensor": k, "kind": "weight", "sqnr_db": v} for k, v in wts.items()],
-        key=lambda r: r["sqnr_db"],
-    )[:10]
-    checks["worst_tensors_sqnr"] = _rounded(worst)
-    checks["sqnr_frames"] = min(SQNR_FRAMES, len(calib_frames))
+    wts = weight_sqnr(
+        graph.model, graph.quantized_nodes, config.per_channel, quantizer.preset.weight_symmetric
+    )
+    checks["worst_tensors_sqnr"] = rounded_rows(worst_tensors(act, wts))
+    checks["sqnr_frames"] = frames
+    return act, wts
 
-    # 4. accuracy budget
-    excluded = list(user_excluded)
+
+def _accuracy(
+    config: QuantizeConfig,
+    ctx: StepContext,
+    source: Path,
+    fit: list[Frame],
+    graph: _FloatGraph,
+    quantizer: QdqQuantizer,
+    act: dict[str, dict[str, float]],
+    wts: dict[str, float],
+    checks: dict[str, Any],
+) -> list[dict[str, Any]]:
+    """With a budget, the search on the fitted split; with eval frames, the int8 graph scored
+    there (budget or not). Returns the nodes the budget kept in float."""
+    acc = config.accuracy
+    if acc is None and not ctx.eval_frames:
+        return []
+    if not ctx.eval_frames:
+        raise RecipeError("quantize.accuracy: there are no eval frames to measure the drop on")
     auto: list[dict[str, Any]] = []
-    if config.accuracy is not None or ctx.eval_frames:
-        auto, accuracy = _fallback(
-            config.accuracy,
-            ctx,
-            fit_frames,
-            run,
-            source,
-            model,
-            quantized_nodes,
-            act,
-            wts,
-            excluded,
+    fitted = None
+    if acc is not None:
+        ranking = rank_nodes(graph.model, graph.quantized_nodes, act, wts)
+        auto, fitted = keep_nodes_in_float(
+            acc, ctx, fit, source, quantizer, ranking, graph.excluded
         )
-        checks["accuracy"] = accuracy
-        excluded += [a["node"] for a in auto]
+    checks["accuracy"] = {
+        "reference": "float ONNX",
+        "budget": acc.model_dump() if acc is not None else None,
+        "method": acc.method if acc is not None else None,
+        "fitted": fitted,
+        "reported": score_on_eval(acc, ctx, source, quantizer.out),
+    }
+    return auto
 
-    checks["excluded"] = (
-        [
-            {
-                "pattern": p,
-                "nodes": _matches([p], node_names)[0],
-                "reason": "listed in quantize.exclude",
-            }
-            for p in config.exclude
-        ]
-        + [
-            {"node": n, "op": "Conv", "reason": f"float_stem ({config.target} preset)"}
-            for n in stem
-        ]
-        + [
-            {
-                "node": a["node"],
-                "op": a["op"],
-                "reason": a["reason"],
-                "sqnr_db": _r(a.get("sqnr_db")),
-                "worst_tensor": a.get("worst"),
-                **({"drop_pp_alone": _r(a["drop_pp_alone"])} if "drop_pp_alone" in a else {}),
-            }
-            for a in auto
-        ]
-    )
+
+def _finish(
+    config: QuantizeConfig,
+    out: Path,
+    source: Path,
+    calibration_frames: int,
+    graph: _FloatGraph,
+    checks: dict[str, Any],
+) -> None:
+    """The int8 file as shipped: only the opsets it uses, the artefact metadata; its facts."""
     int8_model = onnx.load(str(out))
-    _drop_unused_opsets(int8_model)
+    drop_unused_opsets(int8_model)
     update_metadata(
         int8_model,
         precision="int8",
         target=config.target,
         calibration=Calibration(
             method=config.calibration.method,
-            frames=len(calib_frames),
+            frames=calibration_frames,
             split=config.calibration.split,
         ),
     )
     onnx.save(int8_model, str(out))
     checks["qdq"] = qdq_summary(int8_model)
-    checks["op_types_quantized"] = sorted({n.op_type for n in quantized_nodes})
+    checks["op_types_quantized"] = sorted({n.op_type for n in graph.quantized_nodes})
     checks["bytes_float"] = source.stat().st_size
     checks["bytes_int8"] = out.stat().st_size
     checks["size_ratio"] = out.stat().st_size / source.stat().st_size
 
-    # 5. TensorRT's own calibration cache for the FP32 graph
-    float_onnx = ctx.float_onnx_path or source
-    if config.tensorrt_calibration_cache:
-        amax = tensor_amax(float_onnx, reader, config.calibration, tmp)
-        cache = write_tensorrt_cache(
-            amax, ctx.workdir / "calibration.cache", config.tensorrt_version
-        )
-        ranges = write_dynamic_range(amax, ctx.workdir / "dynamic_range.txt")
-        ctx.extra_files["calibration.cache"] = cache
-        ctx.extra_files["dynamic_range.txt"] = ranges
-        checks["tensorrt_calibration_cache"] = {
-            "tensors": len(amax),
-            "header": cache.read_text().splitlines()[0],
-            "for": float_onnx.name,
-        }
 
-    ctx.onnx_path = out
-    ctx.precision = "int8"
-    ctx.notes.extend(_notes(config, settings, out, float_onnx, checks))
-    kept = len(excluded)
-    summary = (
-        f"int8 QDQ for {config.target} ({config.calibration.method} calibration on "
-        f"{len(calib_frames)} frames), file {checks['size_ratio']:.0%} of float"
-        + (f", {kept} node(s) kept in float" if kept else "")
-    )
-    if "accuracy" in checks:
-        fitted, reported = checks["accuracy"]["fitted"], checks["accuracy"]["reported"]
-        if fitted is not None:
-            summary += (
-                f", budget fitted on {fitted['split']} ({len(fitted['frames'])} frames): mIoU drop "
-                f"{fitted['miou_drop_pp']:.2f} pp"
-            )
-        summary += (
-            f", on {reported['split']} ({len(reported['frames'])} frames): mIoU drop "
-            f"{reported['miou_drop_pp']:.2f} pp vs float ONNX"
-        )
-        if reported["holds"] is False:
-            summary += f"; BUDGET MISSED on {reported['split']}: {'; '.join(reported['missed'])}"
-    return StepResult(summary=summary, checks=checks)
-
-
-def _fit_frames(acc: AccuracyConfig | None, ctx: StepContext) -> list[Any]:
-    """The frames the budget's search is fitted on: ``acc.split``, never an eval frame."""
-    if acc is None:
-        return []
-    eval_splits = sorted({f.split for f in ctx.eval_frames})
-    if acc.split in eval_splits:
-        raise RecipeError(
-            f"quantize.accuracy.split is {acc.split!r}, the eval split; a budget fitted on the "
-            "frames it is reported on reports their luck: fit it on val"
-        )
-    frames = [f for f in (ctx.data.frames if ctx.data is not None else []) if f.split == acc.split]
-    if not frames:
-        raise RecipeError(
-            f"quantize.accuracy: split {acc.split!r} has no frames to fit the budget on"
-        )
-    eval_keys = {f.rel for f in ctx.eval_frames}
-    leaked = sorted(f.rel for f in frames if f.rel in eval_keys)
-    if leaked:
-        raise RecipeError(
-            f"quantize.accuracy: {len(leaked)} frame(s) of split {acc.split!r} are also eval "
-            f"frames ({', '.join(leaked[:5])}); fitting and reporting must be disjoint"
-        )
-    return spread(frames, acc.frames) if acc.frames else frames
-
-
-def _fallback(
-    acc: AccuracyConfig | None,
+def _tensorrt_files(
+    config: QuantizeConfig,
     ctx: StepContext,
-    fit_frames: list[Any],
-    run: _Run,
     float_onnx: Path,
-    model: onnx.ModelProto,
-    quantized_nodes: list[onnx.NodeProto],
-    act: dict[str, dict[str, float]],
-    wts: dict[str, float],
-    excluded: list[str],
-) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """With a budget, keep the most sensitive nodes in float until it holds on ``fit_frames``;
-    then (and without a budget, alone) score the result on the eval frames.
-    """
-    if not ctx.eval_frames:
-        raise RecipeError("quantize.accuracy: there are no eval frames to measure the drop on")
-    names = list(ctx.class_names)
-
-    def on(frames: list[Any]) -> Any:
-        frames, images, labels = ctx.load(frames)
-        reference = _scores(
-            OrtPredictor(float_onnx, threads=ctx.threads, name="float"),
-            frames,
-            images,
-            labels,
-            names,
-        )
-
-        def measure() -> _Measurement:
-            int8 = OrtPredictor(run.out, threads=ctx.threads, name="int8")
-            return _scores(int8, frames, images, labels, names)
-
-        return frames, reference, measure
-
-    auto: list[dict[str, Any]] = []
-    fitted = None
-    if acc is not None:
-        ctx.log(f"quantize: fitting the budget on {len(fit_frames)} {acc.split} frame(s)")
-        frames, reference, measure = on(fit_frames)
-        current = measure()
-        history = [_round_record(0, reference, current)]
-        _log_round(ctx, 0, history[-1], 0)
-        ranking = rank_nodes(
-            model, [n for n in quantized_nodes if n.name not in excluded], act, wts
-        )
-        reason = "lowest SQNR"
-        if acc.method == "drop_one" and _violations(acc, reference, current):
-            ranking, reason = (
-                _drop_one(acc, run, excluded, ranking, measure, reference),
-                "drop-one gain",
-            )
-        while missed := _violations(acc, reference, current):
-            if len(auto) >= acc.max_excluded or len(auto) >= len(ranking):
-                limit = (
-                    f"max_excluded {acc.max_excluded}"
-                    if len(auto) >= acc.max_excluded
-                    else "no quantized node left to keep in float"
-                )
-                raise RecipeError(
-                    f"quantize.accuracy: {'; '.join(missed)} after keeping {len(auto)} node(s) "
-                    f"in float ({limit}) (measured on {len(frames)} {acc.split} frames against "
-                    f"the float ONNX; int8 mIoU {current.miou * 100:.2f} %, float "
-                    f"{reference.miou * 100:.2f} %); kept in float: "
-                    + (", ".join(a["node"] for a in auto) or "none")
-                )
-            take = min(acc.batch, acc.max_excluded - len(auto))
-            for entry in ranking[len(auto) : len(auto) + take]:
-                auto.append(
-                    {**entry, "reason": f"accuracy budget ({reason}, fitted on {acc.split})"}
-                )
-            run.quantize(excluded + [a["node"] for a in auto])
-            current = measure()
-            history.append(_round_record(len(auto), reference, current))
-            _log_round(ctx, len(history) - 1, history[-1], take)
-        fitted = {
-            **_split_record(acc.split, frames, reference, current, acc),
-            "rounds": _rounded(history),
-        }
-    ctx.log(f"quantize: measuring int8 against float on {len(ctx.eval_frames)} eval frame(s)")
-    frames, reference, measure = on(ctx.eval_frames)
-    reported = _split_record(frames[0].split, frames, reference, measure(), acc)
-    return auto, {
-        "reference": "float ONNX",
-        "budget": acc.model_dump() if acc is not None else None,
-        "method": acc.method if acc is not None else None,
-        "fitted": fitted,
-        "reported": reported,
+    reader: FrameReader,
+    tmp: Path,
+    checks: dict[str, Any],
+) -> None:
+    """TensorRT's own calibration cache (and dynamic ranges) for the FP32 graph."""
+    amax = tensor_amax(float_onnx, reader, config.calibration, tmp)
+    cache = write_tensorrt_cache(amax, ctx.workdir / "calibration.cache", config.tensorrt_version)
+    ranges = write_dynamic_range(amax, ctx.workdir / "dynamic_range.txt")
+    ctx.extra_files["calibration.cache"] = cache
+    ctx.extra_files["dynamic_range.txt"] = ranges
+    checks["tensorrt_calibration_cache"] = {
+        "tensors": len(amax),
+        "header": cache.read_text().splitlines()[0],
+        "for": float_onnx.name,
     }
-
-
-def _log_round(ctx: StepContext, i: int, record: dict[str, Any], added: int) -> None:
-    """One line per budget round, so a long fallback shows what it tried and what it measured."""
-    ctx.log(
-        f"quantize: budget round {i}: {record['excluded']} node(s) kept in float (+{added}), "
-        f"mIoU drop {record['miou_drop_pp']:.3f} pp, worst condition "
-        f"{record['worst_condition']} {record['worst_condition_drop_pp']:.3f} pp, "
-        f"pixel agreement {100 * record['pixel_agreement']:.3f} %"
-    )
-
-
-def _split_record(
-    split: str,
-    frames: list[Any],
-    reference: _Measurement,
-    current: _Measurement,
-    acc: AccuracyConfig | None,
-) -> dict[str, Any]:
-    """One split's scores of the final int8 graph against the float ONNX, and the budget's
-    verdict on them (``holds`` is None without a budget)."""
-    missed = _violations(acc, reference, current) if acc is not None else []
-    headline_drop = (
-        (reference.miou_headline - current.miou_headline) * 100.0
-        if reference.miou_headline is not None and current.miou_headline is not None
-        else None
-    )
-    return {
-        "split": split,
-        "frames": [f.rel for f in frames],
-        "miou_float": reference.miou,
-        "miou_int8": current.miou,
-        "miou_drop_pp": _drop_pp(reference, current),
-        "miou_headline_float": reference.miou_headline,
-        "miou_headline_int8": current.miou_headline,
-        "miou_headline_drop_pp": headline_drop,
-        "per_condition_drop_pp": {
-            tag: _r(100.0 * (ref.miou - current.per_condition[tag].miou))
-            for tag, ref in reference.per_condition.items()
-            if ref.miou is not None and current.per_condition[tag].miou is not None
-        },
-        "worst_condition": dict(
-            zip(("condition", "drop_pp"), _worst_condition(reference, current), strict=True)
-        ),
-        "pixel_agreement": _agreement(reference, current),
-        "holds": None if acc is None else not missed,
-        "missed": missed,
-    }
-
-
-def _drop_one(
-    acc: AccuracyConfig,
-    run: _Run,
-    excluded: list[str],
-    ranking: list[dict[str, Any]],
-    measure: Any,
-    reference: Any,
-) -> list[dict[str, Any]]:
-    """Re-rank the SQNR shortlist by the measured mIoU gain of keeping each node alone in float.
-
-    Each candidate costs one quantization and one evaluation, so only the 3 × max_excluded
-    lowest-SQNR nodes are measured; the rest keep their SQNR order behind them.
-    """
-    shortlist = ranking[: max(3 * acc.max_excluded, acc.batch)]
-    measured = []
-    for entry in shortlist:
-        run.quantize([*excluded, entry["node"]])
-        measured.append({**entry, "drop_pp_alone": _drop_pp(reference, measure())})
-    measured.sort(key=lambda e: e["drop_pp_alone"])
-    return measured + ranking[len(shortlist) :]
-
-
-def _trtexec_shapes(model_path: Path) -> str:
-    """`` --shapes=image:1x3xHxW`` for a graph with a dynamic batch (trtexec needs one), else ''."""
-    graph = onnx.load(str(model_path), load_external_data=False).graph
-    inits = {i.name for i in graph.initializer}
-    parts = []
-    for inp in graph.input:
-        if inp.name in inits:
-            continue
-        dims = [
-            d.dim_value if d.HasField("dim_value") else None for d in inp.type.tensor_type.shape.dim
-        ]
-        if any(d is None for d in dims):
-            parts.append(f"{inp.name}:" + "x".join(str(d or 1) for d in dims))
-    return f" --shapes={','.join(parts)}" if parts else ""
-
-
-def _notes(
-    config: QuantizeConfig, settings: Settings, out: Path, float_onnx: Path, checks: dict[str, Any]
-) -> list[str]:
-    notes = [
-        f"int8 ({config.target} preset): {out.name} is a QDQ graph calibrated with "
-        f"{config.calibration.method} on {len(checks['calibration']['frames'])} "
-        f"{config.calibration.split} frames."
-    ]
-    if config.target == "tensorrt":
-        notes.append(
-            "TensorRT preset: symmetric int8 (zero points 0), weights kept in float with Q/DQ "
-            "pairs, one Q/DQ pair per consumer, residual Add inputs quantized, Softmax/ArgMax "
-            "left in float."
-        )
-        notes.append(
-            f"TensorRT engine from the QDQ graph: trtexec --onnx={out.name} --int8 --fp16 "
-            f"--saveEngine={out.stem}.plan{_trtexec_shapes(out)}"
-        )
-    if config.tensorrt_calibration_cache:
-        notes.append(
-            f"TensorRT engine from the FP32 graph with the calibration cache (implicit "
-            f"quantization, TensorRT {config.tensorrt_version}): trtexec --onnx={float_onnx.name} "
-            f"--int8 --calib=calibration.cache --saveEngine={float_onnx.stem}.calibrated-int8.plan"
-            f"{_trtexec_shapes(float_onnx)} "
-            "(the cache is tied to the TensorRT version in its header)"
-        )
-    if config.target == "openvino":
-        notes.append("OpenVINO reads the QDQ graph directly: ov.convert_model('model.int8.onnx').")
-    if config.target != "tensorrt":
-        kind = "int8" if settings.activation_type == QuantType.QInt8 else "uint8"
-        sym = "symmetric" if settings.activation_symmetric else "asymmetric"
-        notes.append(
-            f"activations: {sym} {kind}, weights: int8 (per-channel: {config.per_channel})."
-        )
-    return notes
-
-
-def _drop_unused_opsets(model: onnx.ModelProto) -> None:
-    """Keep only the opset imports the graph uses.
-
-    ``quant_pre_process`` saves through onnxruntime, which declares every domain it knows
-    (com.microsoft, nchwc, aten…); consumers such as TensorRT need not see domains no node uses.
-    """
-    used = {n.domain or "" for n in model.graph.node}
-    keep = [
-        o for o in model.opset_import if (o.domain or "") in used or o.domain in ("", "ai.onnx")
-    ]
-    del model.opset_import[:]
-    model.opset_import.extend(keep)
-
-
-def _r(value: float | None) -> float | None:
-    return None if value is None else round(float(value), 3)
-
-
-def _rounded(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    return [{k: (_r(v) if isinstance(v, float) else v) for k, v in row.items()} for row in rows]
