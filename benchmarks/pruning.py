@@ -20,12 +20,12 @@ from pathlib import Path
 from typing import Any
 
 from cmsnet_export.cli import quiet_onnxruntime
-from cmsnet_export.evaluate import evaluate
 from cmsnet_export.latency import time_interleaved
 from cmsnet_export.onnx_graph import conv_macs
 from cmsnet_export.pipeline import build_context
 from cmsnet_export.recipe import load_recipe
 from cmsnet_export.runtimes import OrtPredictor, TorchPredictor
+from cmsnet_export.scoring import evaluate
 from cmsnet_export.steps import STEPS
 
 

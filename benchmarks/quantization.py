@@ -24,11 +24,11 @@ from onnxruntime.quantization import QuantFormat, quantize_static
 
 from cmsnet_export.cli import quiet_onnxruntime
 from cmsnet_export.errors import RecipeError
-from cmsnet_export.evaluate import evaluate
 from cmsnet_export.latency import time_interleaved
 from cmsnet_export.pipeline import build_context
 from cmsnet_export.recipe import load_recipe
 from cmsnet_export.runtimes import OrtPredictor, TorchPredictor
+from cmsnet_export.scoring import evaluate
 from cmsnet_export.steps import STEPS
 from cmsnet_export.steps.calibration import FrameReader, select_calibration_frames
 

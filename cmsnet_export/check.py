@@ -11,7 +11,7 @@ looks at mIoU, so the agreement has a threshold and falling below it fails the c
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -20,12 +20,11 @@ import numpy as np
 from .artefact_metadata import ArtefactMetadata, prepare_input, resolve_metadata
 from .bench import LoadedModel, sha256
 from .data.kamino import load_frames, spread
-from .data.labelme import CLASSES
 from .data.sample import resolve_data
 from .errors import CmsnetError
 from .latency import time_interleaved
-from .metrics import ConfusionMatrix, scores
 from .runtimes import OrtPredictor, to_labels
+from .scoring import Evaluation, evaluate
 
 REFERENCE = "onnxruntime-cpu"
 #: Every runtime the check knows, in the order they are reported.
@@ -134,43 +133,42 @@ def graph_input_size(predictor: OrtPredictor, path: Path) -> tuple[int, int]:
     return int(dims[0]), int(dims[1])
 
 
+class _Recording:
+    """A predictor that keeps each frame's raw output, for the largest-difference column."""
+
+    def __init__(self, predictor: Any) -> None:
+        self.predictor, self.name = predictor, predictor.name
+        self.raws: list[np.ndarray] = []
+
+    def __call__(self, frames: np.ndarray) -> np.ndarray:
+        raw = np.asarray(self.predictor.raw(self.predictor.prepare(frames)))
+        self.raws.append(raw)
+        return to_labels(raw, frames.shape[1:3])
+
+
 def agreement_report(
-    predictions: dict[str, list[np.ndarray]],
-    raws: dict[str, list[np.ndarray]],
-    labels: np.ndarray,
+    scored: Mapping[str, Evaluation],
+    raws: Mapping[str, list[np.ndarray]],
     threshold: float,
-    class_names: Sequence[str] = CLASSES,
     reference: str = REFERENCE,
 ) -> tuple[dict[str, dict[str, Any]], list[str]]:
     """Per runtime: pixel agreement with ``reference`` (overall and worst frame), the largest raw
     output difference when outputs are floats, and mIoU against the ground truth; plus one failure
-    message per runtime below ``threshold``.
+    message per runtime below ``threshold``. ``scored`` comes from :func:`evaluate` with
+    ``reference`` first and every prediction kept.
     """
-    ref = predictions[reference]
+    ref = scored[reference].predictions
     out: dict[str, dict[str, Any]] = {}
     failures = []
-    for name, preds in predictions.items():
-        per_frame = [float((p == r).mean()) for p, r in zip(preds, ref, strict=True)]
-        pixels = [p.size for p in preds]
-        agreement = float(np.dot(per_frame, pixels) / max(1, sum(pixels)))
-        cm = ConfusionMatrix(len(class_names))
-        for p, lb in zip(preds, labels, strict=True):
-            cm.update(lb, p)
-        diff = None
-        if name in raws and all(
-            np.issubdtype(a.dtype, np.floating) and a.shape == b.shape
-            for a, b in zip(raws[name], raws[reference], strict=True)
-        ):
-            diff = max(
-                float(np.max(np.abs(a.astype(np.float64) - b.astype(np.float64))))
-                for a, b in zip(raws[name], raws[reference], strict=True)
-            )
+    for name, result in scored.items():
+        per_frame = [float((p == r).mean()) for p, r in zip(result.predictions, ref, strict=True)]
+        agreement = float(result.agreement or 0.0)
         passed = agreement >= threshold
         out[name] = {
             "agreement": agreement,
             "min_frame_agreement": min(per_frame) if per_frame else None,
-            "max_abs_diff": diff,
-            "miou": scores(cm, class_names).miou,
+            "max_abs_diff": _max_abs_diff(raws.get(name), raws[reference]),
+            "miou": result.overall.miou,
             "passed": passed,
         }
         if not passed:
@@ -179,6 +177,19 @@ def agreement_report(
                 f"threshold {100 * threshold:.3f} % (worst frame {100 * min(per_frame):.3f} %)"
             )
     return out, failures
+
+
+def _max_abs_diff(outputs: list[np.ndarray] | None, reference: list[np.ndarray]) -> float | None:
+    """The largest |difference| between two runtimes' float outputs (None for label outputs)."""
+    if outputs is None or not all(
+        np.issubdtype(a.dtype, np.floating) and a.shape == b.shape
+        for a, b in zip(outputs, reference, strict=True)
+    ):
+        return None
+    return max(
+        float(np.max(np.abs(a.astype(np.float64) - b.astype(np.float64))))
+        for a, b in zip(outputs, reference, strict=True)
+    )
 
 
 def check(
@@ -230,14 +241,13 @@ def check(
     data = resolve_data(data_root)
     kept, images, labels = load_frames(spread(data.split(split), frames), size, warn=log)
     log(f"checking {len(kept)} frames at {size[0]}×{size[1]} in {', '.join(predictors)}")
-    predictions: dict[str, list[np.ndarray]] = {n: [] for n in predictors}
-    raws: dict[str, list[np.ndarray]] = {n: [] for n in predictors}
-    for i in range(len(kept)):
-        for name, p in predictors.items():
-            raw = np.asarray(p.raw(p.prepare(images[i : i + 1])))
-            raws[name].append(raw)
-            predictions[name].append(to_labels(raw, size)[0])
-    results, failures = agreement_report(predictions, raws, labels, threshold, metadata.class_names)
+    recording = {n: _Recording(p) for n, p in predictors.items()}
+    classes = metadata.class_names
+    scored = evaluate(
+        recording, kept, images, labels, classes, keep_predictions=len(kept), progress=False
+    )
+    raws = {n: r.raws for n, r in recording.items()}
+    results, failures = agreement_report(scored, raws, threshold)
     timed = time_interleaved(
         {n: (p.raw, runtime_description(n, p)) for n, p in predictors.items()},
         {n: p.prepare(images[:1]) for n, p in predictors.items()},

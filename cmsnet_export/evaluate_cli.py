@@ -13,8 +13,8 @@ from .artefact_metadata import ArtefactMetadata
 from .data.kamino import load_frames
 from .data.sample import resolve_data
 from .errors import CmsnetError
-from .evaluate import evaluate
 from .runtimes import OrtPredictor, Predictor, TorchPredictor
+from .scoring import evaluate
 
 
 def _predictor(

@@ -30,15 +30,14 @@ from .checkpoint import Checkpoint, load_checkpoint
 from .data.kamino import Frame, load_frames
 from .data.sample import builtin_sample, resolve_data
 from .errors import CmsnetError
-from .evaluate import evaluate
 from .latency import peak_rss_mb, time_interleaved
-from .metrics import ConfusionMatrix, scores
 from .models import arrangement, count_macs, count_params, count_params_keras, layer_table
 from .models.cmsnet import DEFAULT_INPUT
 from .onnx_graph import conv_macs, io_description
 from .recipe import ModelRef, Recipe, load_recipe, recipe_as_dict
 from .report.markdown import write_markdown
 from .runtimes import OrtPredictor, TorchPredictor
+from .scoring import evaluate
 from .steps import STEPS, StepContext
 
 Log = Callable[[str], None]
@@ -440,10 +439,10 @@ def verification_record(
 ) -> dict[str, Any]:
     """The artefact's scores on the first few eval frames, for ``cmsnet-export verify``."""
     n = min(VERIFY_FRAMES, len(frames))
-    cm = ConfusionMatrix(len(class_names))
-    for i in range(n):
-        cm.update(labels[i], predictor(images[i : i + 1])[0])
-    s = scores(cm, class_names)
+    scored = evaluate(
+        {"artifact": predictor}, frames[:n], images[:n], labels[:n], class_names, progress=False
+    )
+    s = scored["artifact"].overall
     return {"frames": [f.rel for f in frames[:n]], "miou": s.miou, "pacc": s.pacc}
 
 

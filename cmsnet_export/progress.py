@@ -17,7 +17,7 @@ from rich.progress import (
 console = Console(stderr=True)
 
 
-def progress_bar() -> Progress:
+def progress_bar(disable: bool = False) -> Progress:
     """A bar with an ``info`` field for running numbers (loss, mIoU); silent under CMSNET_QUIET."""
     return Progress(
         TextColumn("[bold]{task.description}"),
@@ -27,6 +27,6 @@ def progress_bar() -> Progress:
         TimeRemainingColumn(),
         TextColumn("{task.fields[info]}"),
         console=console,
-        disable=bool(os.environ.get("CMSNET_QUIET")),
+        disable=disable or bool(os.environ.get("CMSNET_QUIET")),
         transient=False,
     )

@@ -90,8 +90,8 @@ def robustness(
     """
     from .bench import sha256
     from .checkpoint import load_checkpoint
-    from .evaluate import evaluate
     from .runtimes import OrtPredictor, Predictor, TorchPredictor
+    from .scoring import evaluate
 
     artifact_onnx, reference_checkpoint = Path(artifact_onnx), Path(reference_checkpoint)
     if not artifact_onnx.is_file():

@@ -21,15 +21,14 @@ from safetensors.torch import load_file, save_file
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config_io import load_yaml_model
-from .data.kamino import KaminoSet, load_frames, normalise_batch
+from .data.kamino import Frame, KaminoSet, load_frames, normalise_batch
 from .data.labelme import CLASSES
 from .data.sample import builtin_sample, resolve_data
 from .errors import CmsnetError
-from .evaluate import evaluate
-from .metrics import HEADLINE_CLASSES
 from .models.cmsnet import ArrangementConfig, CMSNet, arrangement
 from .progress import console, progress_bar
 from .runtimes import TorchPredictor
+from .scoring import evaluate
 
 
 class DataConfig(BaseModel):
@@ -241,7 +240,7 @@ def train(config: TrainConfig, max_steps: int | None = None, log: Any = print) -
             step += 1
             info = f"loss {loss.item():.3f}"
             if step % steps_per_epoch == 0 and (step // steps_per_epoch) % config.val_every == 0:
-                val = _validate(model, val_images, val_labels, data)
+                val = _validate(model, val_frames, val_images, val_labels)
                 history.append({"step": step, "loss": loss.item(), "val_miou": val})
                 info += f" val mIoU {val:.3f}"
                 _save_resume(resume, model, optimizer, step, digest)
@@ -279,16 +278,11 @@ def train(config: TrainConfig, max_steps: int | None = None, log: Any = print) -
     return {"step": step, "total_steps": total, "finished": True, "metrics": metrics}
 
 
-def _validate(model: CMSNet, images: np.ndarray, labels: np.ndarray, data: KaminoSet) -> float:
-    model.eval()
+def _validate(model: CMSNet, frames: list[Frame], images: np.ndarray, labels: np.ndarray) -> float:
+    """Validation mIoU in the middle of training (no bar of its own: the training bar is live)."""
     model.output = "argmax"
-    from .metrics import ConfusionMatrix, scores
-
-    cm = ConfusionMatrix(len(CLASSES))
-    with torch.inference_mode():
-        for i in range(len(images)):
-            pred = model(torch.from_numpy(normalise_batch(images[i : i + 1])))
-            cm.update(labels[i : i + 1], pred.numpy())
+    scored = evaluate(
+        {"model": TorchPredictor(model)}, frames, images, labels, CLASSES, progress=False
+    )
     model.output = "logits"
-    result = scores(cm, CLASSES, HEADLINE_CLASSES).miou
-    return float(result or 0.0)
+    return float(scored["model"].overall.miou or 0.0)

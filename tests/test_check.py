@@ -22,8 +22,10 @@ from cmsnet_export.bench import bench, random_input
 from cmsnet_export.check import REFERENCE, agreement_report, check
 from cmsnet_export.cli import main
 from cmsnet_export.data import resolve_data
+from cmsnet_export.data.labelme import CLASSES
 from cmsnet_export.errors import CmsnetError
 from cmsnet_export.robustness import fog, noise, robustness
+from cmsnet_export.scoring import evaluate
 
 HAS_OPENVINO = importlib.util.find_spec("openvino") is not None
 STEPS = "  - remove: {softmax: argmax, dropout: true}\n  - fuse_bn: {}\n  - export: {opset: 17}\n"
@@ -92,7 +94,17 @@ def test_check_cli_fails_below_threshold(
     assert "unknown runtimes ['onnxruntime-tpu']" in capsys.readouterr().err
 
 
-def test_disagreeing_runtime_is_named() -> None:
+class Replay:
+    """A predictor that returns the given labels, one frame per call."""
+
+    def __init__(self, name: str, outputs: list[np.ndarray]) -> None:
+        self.name, self.outputs = name, list(outputs)
+
+    def __call__(self, frames: np.ndarray) -> np.ndarray:
+        return self.outputs.pop(0)[None]
+
+
+def test_disagreeing_runtime_is_named(tiny_data: Path) -> None:
     rng = np.random.default_rng(0)
     labels = rng.integers(0, 10, (3, 8, 8)).astype(np.uint8)
     ref = [lb.astype(np.int64) for lb in labels]
@@ -102,9 +114,16 @@ def test_disagreeing_runtime_is_named() -> None:
         REFERENCE: [r.astype(np.float32) for r in ref],
         "openvino-cpu": [b.astype(np.float32) for b in broken],
     }
-    out, failures = agreement_report(
-        {REFERENCE: ref, "openvino-cpu": broken}, raws, labels, threshold=0.995
+    scored = evaluate(
+        {REFERENCE: Replay(REFERENCE, ref), "openvino-cpu": Replay("openvino-cpu", broken)},
+        resolve_data(tiny_data).frames[:3],
+        np.zeros((3, 8, 8, 3), np.uint8),
+        labels,
+        CLASSES,
+        keep_predictions=3,
+        progress=False,
     )
+    out, failures = agreement_report(scored, raws, threshold=0.995)
     assert out["openvino-cpu"]["agreement"] == pytest.approx(1 - 16 / 192)
     assert out["openvino-cpu"]["min_frame_agreement"] == pytest.approx(0.75)
     assert out["openvino-cpu"]["max_abs_diff"] >= 1

@@ -1,7 +1,10 @@
-"""Reference vs artefact on the same frames: metrics overall, per class and per condition.
+"""Frames × predictors → confusion matrices → metrics overall, per class and per condition.
 
-All predictors see exactly the same frames in the same order, so pixel agreement between them
-is measured on identical inputs.
+The one scoring loop of the package: ``eval``, the report's accuracy and verification record,
+``verify``, ``check``, robustness, training's validation and the quantizer's accuracy budget all
+come through :func:`evaluate`, so a number in one place means what it means in another. All
+predictors see exactly the same frames in the same order, so pixel agreement between them is
+measured on identical inputs.
 """
 
 from __future__ import annotations
@@ -50,15 +53,20 @@ def evaluate(
     headline: Sequence[str] = HEADLINE_CLASSES,
     keep_predictions: int = 0,
     description: str = "evaluating",
+    progress: bool = True,
 ) -> dict[str, Evaluation]:
-    """Score every predictor frame by frame; the first predictor is the reference for agreement."""
+    """Score every predictor frame by frame; the first predictor is the reference for agreement.
+
+    ``progress=False`` for callers that score a handful of frames or already show a bar of
+    their own (rich allows one live display at a time: training's validation runs inside one).
+    """
     k = len(class_names)
     names = list(predictors)
     overall = {n: ConfusionMatrix(k) for n in names}
     by_tag: dict[str, dict[str, ConfusionMatrix]] = {n: {} for n in names}
     agree = dict.fromkeys(names, 0)
     kept: dict[str, list[np.ndarray]] = {n: [] for n in names}
-    with progress_bar() as bar:
+    with progress_bar(disable=not progress) as bar:
         task = bar.add_task(description, total=len(images), info="")
         for i, frame in enumerate(frames):
             first: np.ndarray | None = None
