@@ -120,6 +120,68 @@ def sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
+#: ONNX Runtime's graph optimisation levels, by the names callers pass to :func:`ort_session`.
+ORT_OPTIMIZATION = {"all": "ORT_ENABLE_ALL", "disabled": "ORT_DISABLE_ALL"}
+
+
+def _onnxruntime() -> Any:
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        raise CmsnetError("onnxruntime is not installed (pip install onnxruntime)") from None
+    return ort
+
+
+def ort_providers(requested: Sequence[str] | None = None) -> list[str]:
+    """Execution providers to use: the requested ones that are present, CPU last as fallback."""
+    available = _onnxruntime().get_available_providers()
+    wanted = list(requested or ["CPUExecutionProvider"])
+    missing = [p for p in wanted if p not in available]
+    if missing:
+        raise CmsnetError(
+            f"execution providers {missing} are not available here (available: {available})"
+        )
+    return wanted if "CPUExecutionProvider" in wanted else [*wanted, "CPUExecutionProvider"]
+
+
+def ort_session(
+    model: str | Path | bytes,
+    threads: int,
+    providers: Sequence[str] | None = None,
+    optimization: str = "all",
+    log_severity: int | None = None,
+) -> Any:
+    """The one place an ONNX Runtime session is set up: bench, every predictor, bias correction.
+
+    It lives in this file because bench.py must run alone on a target; ``runtimes`` builds its
+    predictors on it. ``threads`` intra-op threads and one inter-op thread: the graphs run one
+    node at a time, and a second pool would only compete for the same cores. ``optimization``
+    is a key of :data:`ORT_OPTIMIZATION` (``"disabled"`` where intermediate tensors are read and
+    fusion would remove them); ``model`` is a file or a serialised graph.
+    """
+    ort = _onnxruntime()
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.graph_optimization_level = getattr(
+        ort.GraphOptimizationLevel, ORT_OPTIMIZATION[optimization]
+    )
+    if log_severity is not None:
+        options.log_severity_level = log_severity
+    chosen = ort_providers(providers)
+    source = model if isinstance(model, bytes) else str(model)
+    try:
+        return ort.InferenceSession(source, options, providers=chosen)
+    except Exception as exc:  # onnxruntime raises its own untyped errors for bad graphs
+        where = None if isinstance(model, bytes) else model
+        raise CmsnetError(f"ONNX Runtime cannot load the model: {exc}", where) from None
+
+
+def ort_runtime(session: Any) -> str:
+    """How reports name an ONNX Runtime session: its version and the providers it really uses."""
+    return f"onnxruntime {_onnxruntime().__version__} " + ",".join(session.get_providers())
+
+
 class LoadedModel:
     """One loaded model: its input description and a callable that runs a batch."""
 
@@ -135,28 +197,9 @@ class LoadedModel:
             raise CmsnetError(f"unknown runtime {runtime!r}; choose from {', '.join(RUNTIMES)}")
 
     def _load_ort(self, path: Path, providers: Sequence[str] | None, threads: int) -> None:
-        try:
-            import onnxruntime as ort
-        except ImportError:
-            raise CmsnetError("onnxruntime is not installed (pip install onnxruntime)") from None
+        _onnxruntime()
         self.rss_loaded_mb = rss_mb()  # the library itself is not the session's memory
-        available = ort.get_available_providers()
-        wanted = list(providers or ["CPUExecutionProvider"])
-        missing = [p for p in wanted if p not in available]
-        if missing:
-            raise CmsnetError(
-                f"execution providers {missing} are not available here (available: {available})"
-            )
-        if "CPUExecutionProvider" not in wanted:
-            wanted.append("CPUExecutionProvider")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads
-        options.inter_op_num_threads = 1
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        try:
-            session = ort.InferenceSession(str(path), options, providers=wanted)
-        except Exception as exc:  # onnxruntime raises its own untyped errors
-            raise CmsnetError(f"ONNX Runtime cannot load the model: {exc}", path) from None
+        session = ort_session(path, threads, providers)
         inp = session.get_inputs()[0]
         self.input_name = inp.name
         self.shape: list[int | str | None] = list(inp.shape)
@@ -165,7 +208,7 @@ class LoadedModel:
         self.dtype = np.dtype(_ORT_DTYPES[inp.type])
         self.metadata = session.get_modelmeta().custom_metadata_map
         self.providers = session.get_providers()
-        self.runtime = f"onnxruntime {ort.__version__} " + ",".join(self.providers)
+        self.runtime = ort_runtime(session)
         name = self.input_name
         self.run: Callable[[np.ndarray], object] = lambda x: session.run(None, {name: x})
 

@@ -17,13 +17,13 @@ from typing import Any
 
 import numpy as np
 
-from .artefact_metadata import ArtefactMetadata, prepare_input, resolve_metadata
-from .bench import LoadedModel, sha256
+from .artefact_metadata import ArtefactMetadata, resolve_metadata
+from .bench import sha256
 from .data.kamino import load_frames, spread
 from .data.sample import resolve_data
 from .errors import CmsnetError
 from .latency import time_interleaved
-from .runtimes import OrtPredictor, to_labels
+from .runtimes import OpenVinoPredictor, OrtPredictor, to_labels
 from .scoring import Evaluation, evaluate
 
 REFERENCE = "onnxruntime-cpu"
@@ -38,42 +38,6 @@ _ORT_PROVIDERS = {
     "onnxruntime-cuda": ["CUDAExecutionProvider"],
     "onnxruntime-tensorrt": ["TensorrtExecutionProvider", "CUDAExecutionProvider"],
 }
-
-
-class OpenVinoPredictor:
-    """An ONNX file compiled by OpenVINO; the same interface as :class:`OrtPredictor`.
-
-    Loaded by ``bench``'s :class:`LoadedModel`, the one place that sets OpenVINO's options: float
-    parts run in f32 (``bench.OPENVINO_PRECISION``), since OpenVINO's CPU default here would be
-    bf16, which is not the artefact being checked.
-    """
-
-    def __init__(
-        self,
-        path: str | Path,
-        threads: int = 2,
-        device: str = "CPU",
-        metadata: ArtefactMetadata | None = None,
-    ) -> None:
-        self.metadata = metadata or resolve_metadata(path)
-        self._model = LoadedModel(Path(path), "openvino", [device], threads)
-        self.name = f"openvino-{device.lower()}"
-        self.runtime = self._model.runtime
-        self.uint8_input = self.metadata.input.dtype == "uint8"
-        first = self._model.shape[0]
-        self.batch_dim: int | str = first if isinstance(first, int) else "batch"
-
-    def prepare(self, frames: np.ndarray) -> np.ndarray:
-        return prepare_input(frames, self.metadata.input)
-
-    def raw(self, batch: np.ndarray) -> np.ndarray:
-        result = self._model.run(batch)  # OpenVINO's result map: the first output is the labels
-        return np.asarray(next(iter(result.values())))  # type: ignore[attr-defined]
-
-    def __call__(self, frames: np.ndarray) -> np.ndarray:
-        if self.batch_dim == 1 and len(frames) > 1:
-            return np.concatenate([self(frames[i : i + 1]) for i in range(len(frames))])
-        return to_labels(self.raw(self.prepare(frames)), frames.shape[1:3])
 
 
 def available_runtimes() -> dict[str, str | None]:
@@ -102,7 +66,7 @@ def available_runtimes() -> dict[str, str | None]:
 
 def make_predictor(
     name: str, path: Path, threads: int, metadata: ArtefactMetadata | None = None
-) -> Any:
+) -> OrtPredictor | OpenVinoPredictor:
     if name == "openvino-cpu":
         return OpenVinoPredictor(path, threads, metadata=metadata)
     predictor = OrtPredictor(
@@ -113,14 +77,6 @@ def make_predictor(
         if used[0] != _ORT_PROVIDERS[name][0]:
             raise CmsnetError(f"{name}: ONNX Runtime fell back to {used[0]}", path)
     return predictor
-
-
-def runtime_description(name: str, predictor: Any) -> str:
-    if isinstance(predictor, OpenVinoPredictor):
-        return str(predictor.runtime)
-    import onnxruntime as ort
-
-    return f"onnxruntime {ort.__version__} " + ",".join(predictor.session.get_providers())
 
 
 def graph_input_size(predictor: OrtPredictor, path: Path) -> tuple[int, int]:
@@ -249,7 +205,7 @@ def check(
     raws = {n: r.raws for n, r in recording.items()}
     results, failures = agreement_report(scored, raws, threshold)
     timed = time_interleaved(
-        {n: (p.raw, runtime_description(n, p)) for n, p in predictors.items()},
+        {n: (p.raw, p.runtime) for n, p in predictors.items()},
         {n: p.prepare(images[:1]) for n, p in predictors.items()},
         batch=1,
         iterations=iterations,

@@ -96,7 +96,7 @@ def make_predictor(
     path: Path, runtime: Runtime, metadata: ArtefactMetadata, threads: int, name: str
 ) -> Any:
     if runtime == "openvino":
-        from .check import OpenVinoPredictor
+        from .runtimes import OpenVinoPredictor
 
         return OpenVinoPredictor(path, threads, metadata=metadata)
     from .runtimes import OrtPredictor

@@ -3,6 +3,10 @@
 A predictor takes camera frames (N×H×W×3 uint8 RGB) and returns labels (N×H×W int64) at the frame
 size, whatever the model's own input layout and output kind (probabilities, logits, labels, at full
 or 1/OS resolution), so evaluation and agreement checks treat every variant alike.
+
+Sessions are opened by ``bench``'s :func:`~cmsnet_export.bench.ort_session` and
+:class:`~cmsnet_export.bench.LoadedModel` (OpenVINO), the one set-up of each runtime: bench.py
+must run alone on a target, so the factory lives there and the predictors here build on it.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import torch
 import torch.nn.functional as F
 
 from .artefact_metadata import ArtefactMetadata, prepare_input, resolve_metadata
+from .bench import LoadedModel, ort_runtime, ort_session
 from .data.kamino import normalise_batch
 from .errors import CmsnetError
 
@@ -59,24 +64,6 @@ class TorchPredictor:
         return to_labels(self.raw(self.prepare(frames)), frames.shape[1:3])
 
 
-def ort_providers(requested: list[str] | None = None) -> list[str]:
-    """Execution providers to use: the requested ones that are present, CPU last as fallback."""
-    import onnxruntime as ort
-
-    available = ort.get_available_providers()
-    if not requested:
-        return ["CPUExecutionProvider"]
-    missing = [p for p in requested if p not in available]
-    if missing:
-        raise CmsnetError(
-            f"execution providers {missing} are not available here (available: {available})"
-        )
-    return [
-        *requested,
-        *(["CPUExecutionProvider"] if "CPUExecutionProvider" not in requested else []),
-    ]
-
-
 class OrtPredictor:
     """An ONNX file in ONNX Runtime, fed as its metadata says (``metadata`` stands in for a bare
     ONNX file's; without either, :func:`resolve_metadata` says which options to pass)."""
@@ -89,20 +76,9 @@ class OrtPredictor:
         name: str = "onnxruntime",
         metadata: ArtefactMetadata | None = None,
     ) -> None:
-        import onnxruntime as ort
-
         self.metadata = metadata or resolve_metadata(path)
-
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads
-        options.inter_op_num_threads = 1
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        try:
-            self.session = ort.InferenceSession(
-                str(path), options, providers=ort_providers(providers)
-            )
-        except Exception as exc:  # onnxruntime raises its own untyped errors for bad graphs
-            raise CmsnetError(f"ONNX Runtime cannot load the model: {exc}", path) from None
+        self.session = ort_session(path, threads, providers)
+        self.runtime = ort_runtime(self.session)
         self.name = name
         self.threads = threads
         inp = self.session.get_inputs()[0]
@@ -119,5 +95,41 @@ class OrtPredictor:
     def __call__(self, frames: np.ndarray) -> np.ndarray:
         if self.batch_dim == 1 and len(frames) > 1:
             # static-shape graphs (what TensorRT prefers) take one frame at a time
+            return np.concatenate([self(frames[i : i + 1]) for i in range(len(frames))])
+        return to_labels(self.raw(self.prepare(frames)), frames.shape[1:3])
+
+
+class OpenVinoPredictor:
+    """An ONNX file compiled by OpenVINO; the same interface as :class:`OrtPredictor`.
+
+    Loaded by ``bench``'s :class:`LoadedModel`, the one place that sets OpenVINO's options: float
+    parts run in f32 (``bench.OPENVINO_PRECISION``), since OpenVINO's CPU default here would be
+    bf16, which is not the artefact being checked.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        threads: int = 2,
+        device: str = "CPU",
+        metadata: ArtefactMetadata | None = None,
+    ) -> None:
+        self.metadata = metadata or resolve_metadata(path)
+        self._model = LoadedModel(Path(path), "openvino", [device], threads)
+        self.name = f"openvino-{device.lower()}"
+        self.runtime = self._model.runtime
+        self.uint8_input = self.metadata.input.dtype == "uint8"
+        first = self._model.shape[0]
+        self.batch_dim: int | str = first if isinstance(first, int) else "batch"
+
+    def prepare(self, frames: np.ndarray) -> np.ndarray:
+        return prepare_input(frames, self.metadata.input)
+
+    def raw(self, batch: np.ndarray) -> np.ndarray:
+        result = self._model.run(batch)  # OpenVINO's result map: the first output is the labels
+        return np.asarray(next(iter(result.values())))  # type: ignore[attr-defined]
+
+    def __call__(self, frames: np.ndarray) -> np.ndarray:
+        if self.batch_dim == 1 and len(frames) > 1:
             return np.concatenate([self(frames[i : i + 1]) for i in range(len(frames))])
         return to_labels(self.raw(self.prepare(frames)), frames.shape[1:3])
