@@ -234,6 +234,19 @@ def parse_classes(text: str | None) -> list[str] | None:
 # --------------------------------------------------------------------------- the one input path
 
 
+def input_size(spec: InputSpec, graph_shape: Sequence[object]) -> tuple[int, int] | None:
+    """The H×W frames must have for this input: what the metadata records, else the graph
+    input's static dimensions read in the spec's layout; ``None`` when neither says (symbolic
+    H×W). The runtime wrappers read the size here, so an NHWC graph's H×W is never read at
+    NCHW positions."""
+    if spec.size:
+        return spec.size
+    dims = graph_shape[1:3] if spec.layout == "NHWC" else graph_shape[2:4]
+    if len(dims) == 2 and isinstance(dims[0], int) and isinstance(dims[1], int):
+        return dims[0], dims[1]
+    return None
+
+
 def prepare_input(frames: np.ndarray, spec: InputSpec) -> np.ndarray:
     """Camera frames (N×H×W×3 uint8 RGB) → what the artefact's input takes, as its metadata says.
 

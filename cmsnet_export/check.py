@@ -79,16 +79,6 @@ def make_predictor(
     return predictor
 
 
-def graph_input_size(predictor: OrtPredictor, path: Path) -> tuple[int, int]:
-    if predictor.metadata.input.size:
-        return predictor.metadata.input.size
-    shape = predictor.session.get_inputs()[0].shape
-    dims = shape[1:3] if predictor.uint8_input else shape[2:4]
-    if not all(isinstance(d, int) for d in dims):
-        raise CmsnetError("the graph has no static input size; give the size to check at", path)
-    return int(dims[0]), int(dims[1])
-
-
 class _Recording:
     """A predictor that keeps each frame's raw output, for the largest-difference column."""
 
@@ -193,7 +183,9 @@ def check(
         except CmsnetError as exc:
             # a runtime that cannot load the artefact is a finding of the check, not a usage error
             broken[name] = exc.message
-    size = size or graph_input_size(predictors[REFERENCE], path)
+    size = size or predictors[REFERENCE].input_size()
+    if size is None:
+        raise CmsnetError("the graph has no static input size; give the size to check at", path)
     data = resolve_data(data_root)
     kept, images, labels = load_frames(spread(data.split(split), frames), size, warn=log)
     log(f"checking {len(kept)} frames at {size[0]}×{size[1]} in {', '.join(predictors)}")

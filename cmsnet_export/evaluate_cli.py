@@ -24,13 +24,9 @@ def _predictor(
         raise CmsnetError("model file not found", model)
     if model.suffix == ".onnx":
         predictor = OrtPredictor(model, metadata=metadata)
-        size = size or predictor.metadata.input.size
+        size = size or predictor.input_size()
         if size is None:
-            shape = predictor.session.get_inputs()[0].shape
-            dims = shape[1:3] if predictor.uint8_input else shape[2:4]
-            if not all(isinstance(d, int) for d in dims):
-                raise CmsnetError("the graph has no static input size; give --input HxW", model)
-            size = (int(dims[0]), int(dims[1]))
+            raise CmsnetError("the graph has no static input size; give --input HxW", model)
         return predictor, size, predictor.metadata.class_names
     from .checkpoint import load_checkpoint
 

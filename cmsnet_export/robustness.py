@@ -106,9 +106,8 @@ def robustness(
     size = (int(checkpoint.config.input_size[0]), int(checkpoint.config.input_size[1]))
     reference = TorchPredictor(checkpoint.model, threads=threads)
     artifact = OrtPredictor(artifact_onnx, threads=threads, metadata=metadata)
-    shape = artifact.session.get_inputs()[0].shape
-    dims = shape[1:3] if artifact.uint8_input else shape[2:4]
-    if all(isinstance(d, int) for d in dims) and tuple(dims) != size:
+    dims = artifact.input_size()
+    if dims is not None and dims != size:
         raise CmsnetError(
             f"the artefact takes {dims[0]}×{dims[1]} frames but the checkpoint "
             f"{reference_checkpoint} was built for {size[0]}×{size[1]}; is it the right reference?",

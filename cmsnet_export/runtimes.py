@@ -18,7 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .artefact_metadata import ArtefactMetadata, prepare_input, resolve_metadata
+from .artefact_metadata import ArtefactMetadata, input_size, prepare_input, resolve_metadata
 from .bench import LoadedModel, ort_runtime, ort_session
 from .data.kamino import normalise_batch
 from .errors import CmsnetError
@@ -89,6 +89,9 @@ class OrtPredictor:
     def prepare(self, frames: np.ndarray) -> np.ndarray:
         return prepare_input(frames, self.metadata.input)
 
+    def input_size(self) -> tuple[int, int] | None:
+        return input_size(self.metadata.input, self.session.get_inputs()[0].shape)
+
     def raw(self, batch: np.ndarray) -> np.ndarray:
         return self.session.run(None, {self.input_name: batch})[0]
 
@@ -124,6 +127,9 @@ class OpenVinoPredictor:
 
     def prepare(self, frames: np.ndarray) -> np.ndarray:
         return prepare_input(frames, self.metadata.input)
+
+    def input_size(self) -> tuple[int, int] | None:
+        return input_size(self.metadata.input, self._model.shape)
 
     def raw(self, batch: np.ndarray) -> np.ndarray:
         result = self._model.run(batch)  # OpenVINO's result map: the first output is the labels
