@@ -103,6 +103,21 @@ def board_model() -> str | None:
         return None
 
 
+def host_description() -> dict[str, Any]:
+    """The machine a number was measured on, in the one vocabulary every JSON the package writes
+    uses (a bench run's ``device``, a report's ``environment``), so compare reads one set of keys.
+    """
+    return {
+        "cpu": cpu_name(),
+        "board": board_model(),
+        "machine": platform.machine(),
+        "hostname": platform.node(),
+        "system": f"{platform.system()} {platform.release()}",
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+    }
+
+
 def rss_mb() -> float:
     """Current resident set size (Linux /proc), in MiB; 0 where /proc is missing."""
     try:
@@ -372,17 +387,7 @@ def bench(
             "dtype": str(runner.dtype),
             "shape": [d if isinstance(d, int) else "batch" for d in runner.shape],
         },
-        "device": {
-            "cpu": cpu_name(),
-            "board": board_model(),
-            "machine": platform.machine(),
-            "hostname": platform.node(),
-            "system": f"{platform.system()} {platform.release()}",
-            "cores": os.cpu_count(),
-            "providers": runner.providers,
-            "python": platform.python_version(),
-            "numpy": np.__version__,
-        },
+        "device": {**host_description(), "providers": runner.providers, "numpy": np.__version__},
         "latency": latency,
         "skipped": skipped,
         "memory": {"runtime_mb": runtime_mb},

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from .artefact_metadata import update_file
-from .bench import cpu_name, fresh_process_memory_mb, sha256
+from .bench import fresh_process_memory_mb, host_description, sha256
 from .checkpoint import Checkpoint, load_checkpoint
 from .data.kamino import Frame, load_frames
 from .data.sample import builtin_sample, resolve_data
@@ -504,15 +504,9 @@ def environment(threads: int) -> dict[str, Any]:
             packages[name] = version(name)
         except PackageNotFoundError:
             packages[name] = None
-    import platform
-
     return {
         "packages": packages,
-        "python": platform.python_version(),
-        "cpu": cpu_name(),
-        "cores": os.cpu_count(),
-        "machine": platform.machine(),
+        **host_description(),
         "threads": threads,
         "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-        "host": platform.node(),
     }
