@@ -112,3 +112,11 @@ def scores(
         per_class=per_class,
         absent=tuple(name for i, name in enumerate(class_names) if not present[i]),
     )
+
+
+def miou_drop_pp(reference: float | None, candidate: float | None) -> float | None:
+    """How far ``candidate``'s mIoU (0–1) falls below ``reference``'s, in percentage points: the
+    unit every accuracy budget and report states; ``None`` when either is undefined."""
+    if reference is None or candidate is None:
+        return None
+    return 100.0 * (reference - candidate)

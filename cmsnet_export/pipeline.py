@@ -31,6 +31,7 @@ from .data.kamino import Frame, load_frames
 from .data.sample import builtin_sample, resolve_data
 from .errors import CmsnetError
 from .latency import peak_rss_mb, time_interleaved
+from .metrics import miou_drop_pp
 from .models import arrangement, count_macs, count_params, count_params_keras, layer_table
 from .models.cmsnet import DEFAULT_INPUT
 from .onnx_graph import conv_macs, io_description
@@ -359,10 +360,10 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
     report["accuracy"] = {
         "reference": ref.to_dict(),
         "artifact": art.to_dict(),
-        "miou_drop_pp": _drop(ref.overall.miou, art.overall.miou),
-        "miou_headline_drop_pp": _drop(ref.overall.miou_headline, art.overall.miou_headline),
+        "miou_drop_pp": miou_drop_pp(ref.overall.miou, art.overall.miou),
+        "miou_headline_drop_pp": miou_drop_pp(ref.overall.miou_headline, art.overall.miou_headline),
         "per_condition_drop_pp": {
-            tag: _drop(ref.per_condition[tag].miou, art.per_condition[tag].miou)
+            tag: miou_drop_pp(ref.per_condition[tag].miou, art.per_condition[tag].miou)
             for tag in ref.per_condition
         },
         "pixel_agreement": art.agreement,
@@ -478,12 +479,6 @@ def _provenance(meta: dict[str, Any]) -> dict[str, Any]:
     if "provenance" not in meta:
         return {}
     return {"provenance": {k: v for k, v in meta["provenance"].items() if k != "layer_map"}}
-
-
-def _drop(reference: float | None, artifact: float | None) -> float | None:
-    if reference is None or artifact is None:
-        return None
-    return 100.0 * (reference - artifact)
 
 
 def environment(threads: int) -> dict[str, Any]:

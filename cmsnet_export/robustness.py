@@ -32,6 +32,7 @@ from .artefact_metadata import ArtefactMetadata
 from .data.kamino import load_frames, spread
 from .data.sample import resolve_data
 from .errors import CmsnetError
+from .metrics import miou_drop_pp
 
 #: Fog airlight (RGB): a slightly blue grey-white, as real fog looks on camera.
 AIRLIGHT = np.array([225.0, 228.0, 232.0], dtype=np.float32)
@@ -123,7 +124,7 @@ def robustness(
         return {
             "reference_miou": ref,
             "artifact_miou": art,
-            "drop_pp": None if ref is None or art is None else 100.0 * (ref - art),
+            "drop_pp": miou_drop_pp(ref, art),
             "agreement": res["artifact"].agreement,
         }
 
