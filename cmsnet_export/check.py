@@ -19,7 +19,7 @@ import numpy as np
 
 from .artefact_metadata import ArtefactMetadata, resolve_metadata
 from .bench import sha256
-from .data.kamino import load_frames, spread
+from .data.kamino import Frame, load_frames, spread
 from .data.sample import resolve_data
 from .errors import CmsnetError
 from .latency import time_interleaved
@@ -164,58 +164,23 @@ def check(
     if frames < 1 or iterations < 1:
         raise CmsnetError("frames and iterations must be ≥ 1")
     present = available_runtimes()
-    if runtimes:
-        unknown = [r for r in runtimes if r not in RUNTIMES]
-        if unknown:
-            raise CmsnetError(f"unknown runtimes {unknown}; known: {', '.join(RUNTIMES)}")
-        absent = [f"{r} ({present[r]})" for r in runtimes if present[r]]
-        if absent:
-            raise CmsnetError(f"requested runtimes are not available here: {'; '.join(absent)}")
-        chosen = [r for r in RUNTIMES if r in runtimes or r == REFERENCE]
-    else:
-        chosen = [r for r in RUNTIMES if present[r] is None]
+    chosen = _chosen(runtimes, present)
     metadata = metadata or resolve_metadata(path)
-    predictors = {REFERENCE: make_predictor(REFERENCE, path, threads, metadata)}
-    broken: dict[str, str] = {}
-    for name in chosen[1:]:
-        try:
-            predictors[name] = make_predictor(name, path, threads, metadata)
-        except CmsnetError as exc:
-            # a runtime that cannot load the artefact is a finding of the check, not a usage error
-            broken[name] = exc.message
+    predictors, broken = _load_predictors(chosen, path, threads, metadata)
     size = size or predictors[REFERENCE].input_size()
     if size is None:
         raise CmsnetError("the graph has no static input size; give the size to check at", path)
     data = resolve_data(data_root)
     kept, images, labels = load_frames(spread(data.split(split), frames), size, warn=log)
     log(f"checking {len(kept)} frames at {size[0]}×{size[1]} in {', '.join(predictors)}")
-    recording = {n: _Recording(p) for n, p in predictors.items()}
-    classes = metadata.class_names
-    scored = evaluate(
-        recording, kept, images, labels, classes, keep_predictions=len(kept), progress=False
+    results, failures = _agreement(
+        predictors, kept, images, labels, metadata.class_names, threshold
     )
-    raws = {n: r.raws for n, r in recording.items()}
-    results, failures = agreement_report(scored, raws, threshold)
-    timed = time_interleaved(
-        {n: (p.raw, p.runtime) for n, p in predictors.items()},
-        {n: p.prepare(images[:1]) for n, p in predictors.items()},
-        batch=1,
-        iterations=iterations,
-        warmup=1,
-        threads=threads,
-    )
-    for name in predictors:
-        results[name]["runtime"] = timed[name]["runtime"]
-        results[name]["latency"] = timed[name]
+    for name, latency in _latency(predictors, images[:1], iterations, threads).items():
+        results[name] |= {"runtime": latency["runtime"], "latency": latency}
     for name, message in broken.items():
         results[name] = {"error": message, "passed": False}
         failures.append(f"{name} cannot run the artefact: {message}")
-    notes = []
-    if len(predictors) == 1:
-        notes.append(
-            "only ONNX Runtime CPU is present here, so no other runtime was compared; install "
-            "openvino (the [openvino] extra) or onnxruntime-gpu for a real comparison"
-        )
     return {
         "artifact": str(path),
         "artifact_sha256": sha256(path),
@@ -229,5 +194,74 @@ def check(
         "unavailable": {n: why for n, why in present.items() if why and n not in predictors},
         "passed": not failures,
         "failures": failures,
-        "notes": notes,
+        "notes": [] if len(predictors) > 1 else [ALONE],
     }
+
+
+#: The note of a check that had nothing to compare the reference with.
+ALONE = (
+    "only ONNX Runtime CPU is present here, so no other runtime was compared; install "
+    "openvino (the [openvino] extra) or onnxruntime-gpu for a real comparison"
+)
+
+
+def _chosen(requested: Sequence[str] | None, present: dict[str, str | None]) -> list[str]:
+    """The runtimes to run, reference first: those requested (each must be usable here), or
+    every one present."""
+    if not requested:
+        return [r for r in RUNTIMES if present[r] is None]
+    unknown = [r for r in requested if r not in RUNTIMES]
+    if unknown:
+        raise CmsnetError(f"unknown runtimes {unknown}; known: {', '.join(RUNTIMES)}")
+    absent = [f"{r} ({present[r]})" for r in requested if present[r]]
+    if absent:
+        raise CmsnetError(f"requested runtimes are not available here: {'; '.join(absent)}")
+    return [r for r in RUNTIMES if r in requested or r == REFERENCE]
+
+
+def _load_predictors(
+    chosen: Sequence[str], path: Path, threads: int, metadata: ArtefactMetadata
+) -> tuple[dict[str, OrtPredictor | OpenVinoPredictor], dict[str, str]]:
+    """Each chosen runtime's predictor, and why each that could not load the artefact did not
+    (a finding of the check, not a usage error; the reference must load)."""
+    predictors = {REFERENCE: make_predictor(REFERENCE, path, threads, metadata)}
+    broken: dict[str, str] = {}
+    for name in chosen[1:]:
+        try:
+            predictors[name] = make_predictor(name, path, threads, metadata)
+        except CmsnetError as exc:
+            broken[name] = exc.message
+    return predictors, broken
+
+
+def _agreement(
+    predictors: Mapping[str, OrtPredictor | OpenVinoPredictor],
+    frames: Sequence[Frame],
+    images: np.ndarray,
+    labels: np.ndarray,
+    class_names: Sequence[str],
+    threshold: float,
+) -> tuple[dict[str, dict[str, Any]], list[str]]:
+    """Every runtime scored on the same frames, its raw outputs kept, then compared."""
+    recording = {n: _Recording(p) for n, p in predictors.items()}
+    scored = evaluate(
+        recording, frames, images, labels, class_names, keep_predictions=len(frames), progress=False
+    )
+    return agreement_report(scored, {n: r.raws for n, r in recording.items()}, threshold)
+
+
+def _latency(
+    predictors: Mapping[str, OrtPredictor | OpenVinoPredictor],
+    frame: np.ndarray,
+    iterations: int,
+    threads: int,
+) -> dict[str, dict[str, Any]]:
+    """Every runtime timed on the same frame, interleaved (batch 1, one warm-up run)."""
+    return time_interleaved(
+        {n: (p.raw, p.runtime) for n, p in predictors.items()},
+        {n: p.prepare(frame) for n, p in predictors.items()},
+        batch=1,
+        iterations=iterations,
+        warmup=1,
+        threads=threads,
+    )

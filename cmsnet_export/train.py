@@ -181,6 +181,10 @@ def _load_resume(path: Path, model: CMSNet, optimizer: torch.optim.SGD, digest: 
     return int(meta["step"])
 
 
+#: Frames of one split as :func:`load_frames` returns them: (frames, images, labels).
+Split = tuple[list[Frame], np.ndarray, np.ndarray]
+
+
 def train(config: TrainConfig, max_steps: int | None = None, log: Any = print) -> dict[str, Any]:
     """Train (or resume) and write the checkpoint; ``max_steps`` stops early (for tests/resume)."""
     torch.set_num_threads(config.threads)
@@ -188,18 +192,7 @@ def train(config: TrainConfig, max_steps: int | None = None, log: Any = print) -
     arch: ArrangementConfig = arrangement(
         config.arrangement, num_classes=config.num_classes, input_size=config.input_size
     )
-    data: KaminoSet = (
-        resolve_data(config.data.root)
-        if config.data.root is not None
-        else builtin_sample(config.data.sample_frames, config.data.sample_seed)
-    )
-    log(f"data: {data.source}")
-    _, images, labels = load_frames(data.split("train"), config.input_size)
-    if len(images) < 2:
-        raise CmsnetError(
-            f"training needs at least 2 usable train frames, {data.source} has {len(images)}"
-        )
-    val_frames, val_images, val_labels = load_frames(data.split("val"), config.input_size)
+    data, images, labels, val = _load_data(config, log)
     model = CMSNet(arch)
     if config.init is not None:
         model.load_state_dict(load_checkpoint(config.init).model.state_dict())
@@ -222,27 +215,13 @@ def train(config: TrainConfig, max_steps: int | None = None, log: Any = print) -
     with progress_bar() as bar:
         task = bar.add_task("training", total=total, completed=step, info="")
         while step < stop:
-            rng = np.random.default_rng([config.seed, step])
-            epoch, offset = divmod(step, steps_per_epoch)
-            order = np.random.default_rng([config.seed, epoch]).permutation(len(images))
-            idx = order[offset * config.batch_size : (offset + 1) * config.batch_size]
-            if len(idx) == 1:  # BatchNorm cannot train on one frame: borrow the epoch's first
-                idx = np.append(idx, order[0])
-            x, y = augment_batch(images[idx], labels[idx], config.augment, rng)
-            lr = config.lr * (1 - step / total) ** config.poly_power
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-            model.train()
-            loss = F.cross_entropy(model(x), y, weight=weights)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
+            loss, lr = _sgd_step(model, optimizer, config, images, labels, weights, step, total)
             step += 1
-            info = f"loss {loss.item():.3f}"
+            info = f"loss {loss:.3f}"
             if step % steps_per_epoch == 0 and (step // steps_per_epoch) % config.val_every == 0:
-                val = _validate(model, val_frames, val_images, val_labels)
-                history.append({"step": step, "loss": loss.item(), "val_miou": val})
-                info += f" val mIoU {val:.3f}"
+                miou = _validate(model, *val)
+                history.append({"step": step, "loss": loss, "val_miou": miou})
+                info += f" val mIoU {miou:.3f}"
                 _save_resume(resume, model, optimizer, step, digest)
             bar.update(task, completed=step, info=info)
             if not console.is_terminal and (step % 100 == 0 or "val" in info):
@@ -251,18 +230,7 @@ def train(config: TrainConfig, max_steps: int | None = None, log: Any = print) -
         _save_resume(resume, model, optimizer, step, digest)
         log(f"stopped at step {step}/{total}; run again to resume")
         return {"step": step, "total_steps": total, "finished": False}
-    model.output = "softmax"
-    model.eval()
-    test_frames, test_images, test_labels = load_frames(data.split("test"), config.input_size)
-    predictor = TorchPredictor(model)
-    metrics = {
-        "val": evaluate({"model": predictor}, val_frames, val_images, val_labels, CLASSES)[
-            "model"
-        ].to_dict(),
-        "test": evaluate({"model": predictor}, test_frames, test_images, test_labels, CLASSES)[
-            "model"
-        ].to_dict(),
-    }
+    metrics = _final_metrics(model, data, config.input_size, val)
     meta = {
         "seed": config.seed,
         "epochs": config.epochs,
@@ -276,6 +244,66 @@ def train(config: TrainConfig, max_steps: int | None = None, log: Any = print) -
     save_checkpoint(model, config.output, CLASSES, meta)
     resume.unlink(missing_ok=True)
     return {"step": step, "total_steps": total, "finished": True, "metrics": metrics}
+
+
+def _load_data(config: TrainConfig, log: Any) -> tuple[KaminoSet, np.ndarray, np.ndarray, Split]:
+    """The data set, its train frames (images, labels) and its val split, at the input size."""
+    data: KaminoSet = (
+        resolve_data(config.data.root)
+        if config.data.root is not None
+        else builtin_sample(config.data.sample_frames, config.data.sample_seed)
+    )
+    log(f"data: {data.source}")
+    _, images, labels = load_frames(data.split("train"), config.input_size)
+    if len(images) < 2:
+        raise CmsnetError(
+            f"training needs at least 2 usable train frames, {data.source} has {len(images)}"
+        )
+    return data, images, labels, load_frames(data.split("val"), config.input_size)
+
+
+def _sgd_step(
+    model: CMSNet,
+    optimizer: torch.optim.SGD,
+    config: TrainConfig,
+    images: np.ndarray,
+    labels: np.ndarray,
+    weights: torch.Tensor | None,
+    step: int,
+    total: int,
+) -> tuple[float, float]:
+    """One step on the batch that (seed, step) alone determine; returns (loss, learning rate)."""
+    steps_per_epoch = math.ceil(len(images) / config.batch_size)
+    rng = np.random.default_rng([config.seed, step])
+    epoch, offset = divmod(step, steps_per_epoch)
+    order = np.random.default_rng([config.seed, epoch]).permutation(len(images))
+    idx = order[offset * config.batch_size : (offset + 1) * config.batch_size]
+    if len(idx) == 1:  # BatchNorm cannot train on one frame: borrow the epoch's first
+        idx = np.append(idx, order[0])
+    x, y = augment_batch(images[idx], labels[idx], config.augment, rng)
+    lr = config.lr * (1 - step / total) ** config.poly_power
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    model.train()
+    loss = F.cross_entropy(model(x), y, weight=weights)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return loss.item(), lr
+
+
+def _final_metrics(
+    model: CMSNet, data: KaminoSet, size: tuple[int, int], val: Split
+) -> dict[str, Any]:
+    """The finished network's scores on val and test, as the checkpoint's sidecar records them."""
+    model.output = "softmax"
+    model.eval()
+    predictor = {"model": TorchPredictor(model)}
+    test = load_frames(data.split("test"), size)
+    return {
+        name: evaluate(predictor, frames, images, labels, CLASSES)["model"].to_dict()
+        for name, (frames, images, labels) in (("val", val), ("test", test))
+    }
 
 
 def _validate(model: CMSNet, frames: list[Frame], images: np.ndarray, labels: np.ndarray) -> float:
