@@ -24,7 +24,7 @@ import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -163,16 +163,16 @@ def ort_session(
     model: str | Path | bytes,
     threads: int,
     providers: Sequence[str] | None = None,
-    optimization: str = "all",
-    log_severity: int | None = None,
+    optimization: Literal["all", "disabled"] = "all",
 ) -> Any:
-    """The one place an ONNX Runtime session is set up: bench, every predictor, bias correction.
+    """The one place an ONNX Runtime session is set up (bench and every predictor).
 
     It lives in this file because bench.py must run alone on a target; ``runtimes`` builds its
     predictors on it. ``threads`` intra-op threads and one inter-op thread: the graphs run one
-    node at a time, and a second pool would only compete for the same cores. ``optimization``
-    is a key of :data:`ORT_OPTIMIZATION` (``"disabled"`` where intermediate tensors are read and
-    fusion would remove them); ``model`` is a file or a serialised graph.
+    node at a time, and a second pool would only compete for the same cores. ``model`` is a file
+    or a serialised graph, and ``optimization="disabled"`` serves a caller that reads
+    intermediate tensors, which fusion would remove (bias correction's tapped graph). Log
+    severity is the process's (the CLI lowers it once), not a session's.
     """
     ort = _onnxruntime()
     options = ort.SessionOptions()
@@ -181,8 +181,6 @@ def ort_session(
     options.graph_optimization_level = getattr(
         ort.GraphOptimizationLevel, ORT_OPTIMIZATION[optimization]
     )
-    if log_severity is not None:
-        options.log_severity_level = log_severity
     chosen = ort_providers(providers)
     source = model if isinstance(model, bytes) else str(model)
     try:
