@@ -11,6 +11,7 @@ must run alone on a target, so the factory lives there and the predictors here b
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Protocol
 
@@ -64,7 +65,30 @@ class TorchPredictor:
         return to_labels(self.raw(self.prepare(frames)), frames.shape[1:3])
 
 
-class OrtPredictor:
+class _ArtefactPredictor:
+    """What a predictor over an ONNX artefact is in any runtime: fed as the artefact's metadata
+    says, sized by it (or its graph), and given one frame at a time where the batch is static."""
+
+    metadata: ArtefactMetadata
+    graph_shape: Sequence[object]  # the graph input's dimensions, symbolic ones included
+
+    def raw(self, batch: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def prepare(self, frames: np.ndarray) -> np.ndarray:
+        return prepare_input(frames, self.metadata.input)
+
+    def input_size(self) -> tuple[int, int] | None:
+        return input_size(self.metadata.input, self.graph_shape)
+
+    def __call__(self, frames: np.ndarray) -> np.ndarray:
+        if self.graph_shape[0] == 1 and len(frames) > 1:
+            # static-shape graphs (what TensorRT prefers) take one frame at a time
+            return np.concatenate([self(frames[i : i + 1]) for i in range(len(frames))])
+        return to_labels(self.raw(self.prepare(frames)), frames.shape[1:3])
+
+
+class OrtPredictor(_ArtefactPredictor):
     """An ONNX file in ONNX Runtime, fed as its metadata says (``metadata`` stands in for a bare
     ONNX file's; without either, :func:`resolve_metadata` says which options to pass)."""
 
@@ -83,26 +107,14 @@ class OrtPredictor:
         self.threads = threads
         inp = self.session.get_inputs()[0]
         self.input_name = inp.name
-        self.uint8_input = self.metadata.input.dtype == "uint8"
+        self.graph_shape = list(inp.shape)
         self.batch_dim = inp.shape[0]
-
-    def prepare(self, frames: np.ndarray) -> np.ndarray:
-        return prepare_input(frames, self.metadata.input)
-
-    def input_size(self) -> tuple[int, int] | None:
-        return input_size(self.metadata.input, self.session.get_inputs()[0].shape)
 
     def raw(self, batch: np.ndarray) -> np.ndarray:
         return self.session.run(None, {self.input_name: batch})[0]
 
-    def __call__(self, frames: np.ndarray) -> np.ndarray:
-        if self.batch_dim == 1 and len(frames) > 1:
-            # static-shape graphs (what TensorRT prefers) take one frame at a time
-            return np.concatenate([self(frames[i : i + 1]) for i in range(len(frames))])
-        return to_labels(self.raw(self.prepare(frames)), frames.shape[1:3])
 
-
-class OpenVinoPredictor:
+class OpenVinoPredictor(_ArtefactPredictor):
     """An ONNX file compiled by OpenVINO; the same interface as :class:`OrtPredictor`.
 
     Loaded by ``bench``'s :class:`LoadedModel`, the one place that sets OpenVINO's options: float
@@ -121,21 +133,8 @@ class OpenVinoPredictor:
         self._model = LoadedModel(Path(path), "openvino", [device], threads)
         self.name = f"openvino-{device.lower()}"
         self.runtime = self._model.runtime
-        self.uint8_input = self.metadata.input.dtype == "uint8"
-        first = self._model.shape[0]
-        self.batch_dim: int | str = first if isinstance(first, int) else "batch"
-
-    def prepare(self, frames: np.ndarray) -> np.ndarray:
-        return prepare_input(frames, self.metadata.input)
-
-    def input_size(self) -> tuple[int, int] | None:
-        return input_size(self.metadata.input, self._model.shape)
+        self.graph_shape = self._model.shape
 
     def raw(self, batch: np.ndarray) -> np.ndarray:
         result = self._model.run(batch)  # OpenVINO's result map: the first output is the labels
         return np.asarray(next(iter(result.values())))  # type: ignore[attr-defined]
-
-    def __call__(self, frames: np.ndarray) -> np.ndarray:
-        if self.batch_dim == 1 and len(frames) > 1:
-            return np.concatenate([self(frames[i : i + 1]) for i in range(len(frames))])
-        return to_labels(self.raw(self.prepare(frames)), frames.shape[1:3])
