@@ -353,7 +353,7 @@ def bench(
             f"({runner.dtype} {runner.shape})",
             file=sys.stderr,
         )
-    first = int(runner.shape[0]) if runner.batch_is_static() else 1
+    first = runner.shape[0] if isinstance(runner.shape[0], int) and runner.batch_is_static() else 1
     runner.run(random_input(runner.shape, runner.dtype, first, seed))
     # what the session holds once loaded and warmed on one frame: weights, arena, kernels
     runtime_mb = round(rss_mb() - runner.rss_loaded_mb, 1)

@@ -58,7 +58,7 @@ def conv_macs(model: onnx.ModelProto | str | Path, batch: int = 1) -> int:
         if w is None or out is None or not all(isinstance(d, int) for d in out[1:]):
             raise ValueError(f"cannot infer the shape of conv {node.name!r}")
         _, cin_per_group, *kernel = w
-        spatial = int(np.prod(out[2:]))
+        spatial = int(np.prod([int(d) for d in out[2:]]))
         total += out[1] * spatial * cin_per_group * int(np.prod(kernel))
     return total * batch
 

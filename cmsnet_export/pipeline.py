@@ -484,7 +484,7 @@ def _provenance(meta: dict[str, Any]) -> dict[str, Any]:
 def environment(threads: int) -> dict[str, Any]:
     from importlib.metadata import PackageNotFoundError, version
 
-    packages = {}
+    packages: dict[str, str | None] = {}
     for name in (
         "cmsnet-export",
         "torch",
