@@ -24,6 +24,7 @@ from cmsnet_export.cli import main
 from cmsnet_export.data import resolve_data
 from cmsnet_export.data.labelme import CLASSES
 from cmsnet_export.errors import CmsnetError
+from cmsnet_export.pipeline import environment
 from cmsnet_export.robustness import fog, noise, robustness
 from cmsnet_export.scoring import evaluate
 
@@ -168,6 +169,15 @@ def test_bench_json_fields(
     assert x.shape == (4, 16, 24, 3) and x.dtype == np.uint8 and x.max() > 200
     with pytest.raises(CmsnetError, match="not available here"):
         bench(artefact, providers=["CUDAExecutionProvider"], iterations=1)
+
+
+def test_bench_and_report_describe_the_machine_alike(artefact: Path) -> None:
+    """compare reads one vocabulary: a bench run's device and a report's environment agree."""
+    device = bench(artefact, iterations=1, warmup=0, batches=[1], threads=1)["device"]
+    env = environment(1)
+    host = {"cpu", "board", "machine", "hostname", "system", "cores", "python"}
+    assert host <= set(device) and host <= set(env) and "host" not in env
+    assert {k: env[k] for k in host} == {k: device[k] for k in host}
 
 
 def test_bench_runs_without_the_package(artefact: Path, tmp_path: Path) -> None:

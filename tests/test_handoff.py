@@ -14,7 +14,7 @@ import onnx
 import pytest
 from conftest import REPO, write_recipe
 
-from cmsnet_export.artefact_metadata import read_metadata
+from cmsnet_export.artefact_metadata import InputSpec, input_size, read_metadata
 from cmsnet_export.cli import main
 from cmsnet_export.data.kamino import load_frames, scan_kamino
 from cmsnet_export.data.labelme import CLASSES
@@ -242,3 +242,12 @@ def test_example_script_without_the_package(
         _, small, _ = load_frames([frame], (65, 97))
         expected = OrtPredictor(built[kind], threads=1)(small)[0]
         assert np.array_equal(got, colourise(expected)), kind
+
+
+def test_input_size_is_read_in_the_inputs_layout() -> None:
+    """NHWC puts H×W at 1–2, NCHW at 2–3; the metadata's own size wins; symbolic H×W is unknown."""
+    assert input_size(InputSpec.of("uint8_nhwc"), [1, 65, 97, 3]) == (65, 97)
+    assert input_size(InputSpec.of("float_nchw"), [1, 3, 65, 97]) == (65, 97)
+    assert input_size(InputSpec.of("float_nchw"), ["batch", 3, "h", "w"]) is None
+    recorded = InputSpec.of("float_nchw", height=10, width=20)
+    assert input_size(recorded, ["batch", 3, "h", "w"]) == (10, 20)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cmsnet_export.metrics import ConfusionMatrix, scores
+from cmsnet_export.metrics import ConfusionMatrix, miou_drop_pp, scores
 
 NAMES = ["background", "road", "car", "person"]
 
@@ -71,3 +71,9 @@ def test_headline_subset() -> None:
 def test_shape_mismatch_is_refused() -> None:
     with pytest.raises(ValueError, match="does not match"):
         scores(np.zeros((3, 3)), NAMES)
+
+
+def test_miou_drop_in_percentage_points() -> None:
+    assert miou_drop_pp(0.62, 0.6125) == pytest.approx(0.75)
+    assert miou_drop_pp(0.5, 0.55) == pytest.approx(-5.0)  # a gain is a negative drop
+    assert miou_drop_pp(None, 0.5) is None and miou_drop_pp(0.5, None) is None
