@@ -17,9 +17,9 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from cmsnet_export.evaluate import Evaluation
 from cmsnet_export.log_setup import quiet_onnxruntime
 from cmsnet_export.onnx_graph import conv_macs
+from cmsnet_export.scoring import Evaluation
 from cmsnet_export.steps import STEPS
 from cmsnet_export.variants import RecipeVariants
 

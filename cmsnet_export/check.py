@@ -11,21 +11,20 @@ looks at mIoU, so the agreement has a threshold and falling below it fails the c
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .artefact_metadata import ArtefactMetadata, prepare_input, resolve_metadata
-from .bench import LoadedModel, sha256
-from .data.kamino import load_frames, spread
-from .data.labelme import CLASSES
+from .artefact_metadata import ArtefactMetadata, resolve_metadata
+from .bench import sha256
+from .data.kamino import Frame, load_frames, spread
 from .data.sample import resolve_data
 from .errors import CmsnetError
 from .latency import time_interleaved
-from .metrics import ConfusionMatrix, scores
-from .runtimes import OrtPredictor, to_labels
+from .runtimes import OpenVinoPredictor, OrtPredictor, to_labels
+from .scoring import Evaluation, evaluate
 
 REFERENCE = "onnxruntime-cpu"
 #: Every runtime the check knows, in the order they are reported.
@@ -39,42 +38,6 @@ _ORT_PROVIDERS = {
     "onnxruntime-cuda": ["CUDAExecutionProvider"],
     "onnxruntime-tensorrt": ["TensorrtExecutionProvider", "CUDAExecutionProvider"],
 }
-
-
-class OpenVinoPredictor:
-    """An ONNX file compiled by OpenVINO; the same interface as :class:`OrtPredictor`.
-
-    Loaded by ``bench``'s :class:`LoadedModel`, the one place that sets OpenVINO's options: float
-    parts run in f32 (``bench.OPENVINO_PRECISION``), since OpenVINO's CPU default here would be
-    bf16, which is not the artefact being checked.
-    """
-
-    def __init__(
-        self,
-        path: str | Path,
-        threads: int = 2,
-        device: str = "CPU",
-        metadata: ArtefactMetadata | None = None,
-    ) -> None:
-        self.metadata = metadata or resolve_metadata(path)
-        self._model = LoadedModel(Path(path), "openvino", [device], threads)
-        self.name = f"openvino-{device.lower()}"
-        self.runtime = self._model.runtime
-        self.uint8_input = self.metadata.input.dtype == "uint8"
-        first = self._model.shape[0]
-        self.batch_dim: int | str = first if isinstance(first, int) else "batch"
-
-    def prepare(self, frames: np.ndarray) -> np.ndarray:
-        return prepare_input(frames, self.metadata.input)
-
-    def raw(self, batch: np.ndarray) -> np.ndarray:
-        result = self._model.run(batch)  # OpenVINO's result map: the first output is the labels
-        return np.asarray(next(iter(result.values())))  # type: ignore[attr-defined]
-
-    def __call__(self, frames: np.ndarray) -> np.ndarray:
-        if self.batch_dim == 1 and len(frames) > 1:
-            return np.concatenate([self(frames[i : i + 1]) for i in range(len(frames))])
-        return to_labels(self.raw(self.prepare(frames)), frames.shape[1:3])
 
 
 def available_runtimes() -> dict[str, str | None]:
@@ -103,7 +66,7 @@ def available_runtimes() -> dict[str, str | None]:
 
 def make_predictor(
     name: str, path: Path, threads: int, metadata: ArtefactMetadata | None = None
-) -> Any:
+) -> OrtPredictor | OpenVinoPredictor:
     if name == "openvino-cpu":
         return OpenVinoPredictor(path, threads, metadata=metadata)
     predictor = OrtPredictor(
@@ -116,61 +79,42 @@ def make_predictor(
     return predictor
 
 
-def runtime_description(name: str, predictor: Any) -> str:
-    if isinstance(predictor, OpenVinoPredictor):
-        return str(predictor.runtime)
-    import onnxruntime as ort
+class _Recording:
+    """A predictor that keeps each frame's raw output, for the largest-difference column."""
 
-    return f"onnxruntime {ort.__version__} " + ",".join(predictor.session.get_providers())
+    def __init__(self, predictor: Any) -> None:
+        self.predictor, self.name = predictor, predictor.name
+        self.raws: list[np.ndarray] = []
 
-
-def graph_input_size(predictor: OrtPredictor, path: Path) -> tuple[int, int]:
-    if predictor.metadata.input.size:
-        return predictor.metadata.input.size
-    shape = predictor.session.get_inputs()[0].shape
-    dims = shape[1:3] if predictor.uint8_input else shape[2:4]
-    if not all(isinstance(d, int) for d in dims):
-        raise CmsnetError("the graph has no static input size; give the size to check at", path)
-    return int(dims[0]), int(dims[1])
+    def __call__(self, frames: np.ndarray) -> np.ndarray:
+        raw = np.asarray(self.predictor.raw(self.predictor.prepare(frames)))
+        self.raws.append(raw)
+        return to_labels(raw, frames.shape[1:3])
 
 
 def agreement_report(
-    predictions: dict[str, list[np.ndarray]],
-    raws: dict[str, list[np.ndarray]],
-    labels: np.ndarray,
+    scored: Mapping[str, Evaluation],
+    raws: Mapping[str, list[np.ndarray]],
     threshold: float,
-    class_names: Sequence[str] = CLASSES,
     reference: str = REFERENCE,
 ) -> tuple[dict[str, dict[str, Any]], list[str]]:
     """Per runtime: pixel agreement with ``reference`` (overall and worst frame), the largest raw
     output difference when outputs are floats, and mIoU against the ground truth; plus one failure
-    message per runtime below ``threshold``.
+    message per runtime below ``threshold``. ``scored`` comes from :func:`evaluate` with
+    ``reference`` first and every prediction kept.
     """
-    ref = predictions[reference]
+    ref = scored[reference].predictions
     out: dict[str, dict[str, Any]] = {}
     failures = []
-    for name, preds in predictions.items():
-        per_frame = [float((p == r).mean()) for p, r in zip(preds, ref, strict=True)]
-        pixels = [p.size for p in preds]
-        agreement = float(np.dot(per_frame, pixels) / max(1, sum(pixels)))
-        cm = ConfusionMatrix(len(class_names))
-        for p, lb in zip(preds, labels, strict=True):
-            cm.update(lb, p)
-        diff = None
-        if name in raws and all(
-            np.issubdtype(a.dtype, np.floating) and a.shape == b.shape
-            for a, b in zip(raws[name], raws[reference], strict=True)
-        ):
-            diff = max(
-                float(np.max(np.abs(a.astype(np.float64) - b.astype(np.float64))))
-                for a, b in zip(raws[name], raws[reference], strict=True)
-            )
+    for name, result in scored.items():
+        per_frame = [float((p == r).mean()) for p, r in zip(result.predictions, ref, strict=True)]
+        agreement = float(result.agreement or 0.0)
         passed = agreement >= threshold
         out[name] = {
             "agreement": agreement,
             "min_frame_agreement": min(per_frame) if per_frame else None,
-            "max_abs_diff": diff,
-            "miou": scores(cm, class_names).miou,
+            "max_abs_diff": _max_abs_diff(raws.get(name), raws[reference]),
+            "miou": result.overall.miou,
             "passed": passed,
         }
         if not passed:
@@ -179,6 +123,19 @@ def agreement_report(
                 f"threshold {100 * threshold:.3f} % (worst frame {100 * min(per_frame):.3f} %)"
             )
     return out, failures
+
+
+def _max_abs_diff(outputs: list[np.ndarray] | None, reference: list[np.ndarray]) -> float | None:
+    """The largest |difference| between two runtimes' float outputs (None for label outputs)."""
+    if outputs is None or not all(
+        np.issubdtype(a.dtype, np.floating) and a.shape == b.shape
+        for a, b in zip(outputs, reference, strict=True)
+    ):
+        return None
+    return max(
+        float(np.max(np.abs(a.astype(np.float64) - b.astype(np.float64))))
+        for a, b in zip(outputs, reference, strict=True)
+    )
 
 
 def check(
@@ -207,57 +164,23 @@ def check(
     if frames < 1 or iterations < 1:
         raise CmsnetError("frames and iterations must be ≥ 1")
     present = available_runtimes()
-    if runtimes:
-        unknown = [r for r in runtimes if r not in RUNTIMES]
-        if unknown:
-            raise CmsnetError(f"unknown runtimes {unknown}; known: {', '.join(RUNTIMES)}")
-        absent = [f"{r} ({present[r]})" for r in runtimes if present[r]]
-        if absent:
-            raise CmsnetError(f"requested runtimes are not available here: {'; '.join(absent)}")
-        chosen = [r for r in RUNTIMES if r in runtimes or r == REFERENCE]
-    else:
-        chosen = [r for r in RUNTIMES if present[r] is None]
+    chosen = _chosen(runtimes, present)
     metadata = metadata or resolve_metadata(path)
-    predictors = {REFERENCE: make_predictor(REFERENCE, path, threads, metadata)}
-    broken: dict[str, str] = {}
-    for name in chosen[1:]:
-        try:
-            predictors[name] = make_predictor(name, path, threads, metadata)
-        except CmsnetError as exc:
-            # a runtime that cannot load the artefact is a finding of the check, not a usage error
-            broken[name] = exc.message
-    size = size or graph_input_size(predictors[REFERENCE], path)
+    predictors, broken = _load_predictors(chosen, path, threads, metadata)
+    size = size or predictors[REFERENCE].input_size()
+    if size is None:
+        raise CmsnetError("the graph has no static input size; give the size to check at", path)
     data = resolve_data(data_root)
     kept, images, labels = load_frames(spread(data.split(split), frames), size, warn=log)
     log(f"checking {len(kept)} frames at {size[0]}×{size[1]} in {', '.join(predictors)}")
-    predictions: dict[str, list[np.ndarray]] = {n: [] for n in predictors}
-    raws: dict[str, list[np.ndarray]] = {n: [] for n in predictors}
-    for i in range(len(kept)):
-        for name, p in predictors.items():
-            raw = np.asarray(p.raw(p.prepare(images[i : i + 1])))
-            raws[name].append(raw)
-            predictions[name].append(to_labels(raw, size)[0])
-    results, failures = agreement_report(predictions, raws, labels, threshold, metadata.class_names)
-    timed = time_interleaved(
-        {n: (p.raw, runtime_description(n, p)) for n, p in predictors.items()},
-        {n: p.prepare(images[:1]) for n, p in predictors.items()},
-        batch=1,
-        iterations=iterations,
-        warmup=1,
-        threads=threads,
+    results, failures = _agreement(
+        predictors, kept, images, labels, metadata.class_names, threshold
     )
-    for name in predictors:
-        results[name]["runtime"] = timed[name]["runtime"]
-        results[name]["latency"] = timed[name]
+    for name, latency in _latency(predictors, images[:1], iterations, threads).items():
+        results[name] |= {"runtime": latency["runtime"], "latency": latency}
     for name, message in broken.items():
         results[name] = {"error": message, "passed": False}
         failures.append(f"{name} cannot run the artefact: {message}")
-    notes = []
-    if len(predictors) == 1:
-        notes.append(
-            "only ONNX Runtime CPU is present here, so no other runtime was compared; install "
-            "openvino (the [openvino] extra) or onnxruntime-gpu for a real comparison"
-        )
     return {
         "artifact": str(path),
         "artifact_sha256": sha256(path),
@@ -271,5 +194,74 @@ def check(
         "unavailable": {n: why for n, why in present.items() if why and n not in predictors},
         "passed": not failures,
         "failures": failures,
-        "notes": notes,
+        "notes": [] if len(predictors) > 1 else [ALONE],
     }
+
+
+#: The note of a check that had nothing to compare the reference with.
+ALONE = (
+    "only ONNX Runtime CPU is present here, so no other runtime was compared; install "
+    "openvino (the [openvino] extra) or onnxruntime-gpu for a real comparison"
+)
+
+
+def _chosen(requested: Sequence[str] | None, present: dict[str, str | None]) -> list[str]:
+    """The runtimes to run, reference first: those requested (each must be usable here), or
+    every one present."""
+    if not requested:
+        return [r for r in RUNTIMES if present[r] is None]
+    unknown = [r for r in requested if r not in RUNTIMES]
+    if unknown:
+        raise CmsnetError(f"unknown runtimes {unknown}; known: {', '.join(RUNTIMES)}")
+    absent = [f"{r} ({present[r]})" for r in requested if present[r]]
+    if absent:
+        raise CmsnetError(f"requested runtimes are not available here: {'; '.join(absent)}")
+    return [r for r in RUNTIMES if r in requested or r == REFERENCE]
+
+
+def _load_predictors(
+    chosen: Sequence[str], path: Path, threads: int, metadata: ArtefactMetadata
+) -> tuple[dict[str, OrtPredictor | OpenVinoPredictor], dict[str, str]]:
+    """Each chosen runtime's predictor, and why each that could not load the artefact did not
+    (a finding of the check, not a usage error; the reference must load)."""
+    predictors = {REFERENCE: make_predictor(REFERENCE, path, threads, metadata)}
+    broken: dict[str, str] = {}
+    for name in chosen[1:]:
+        try:
+            predictors[name] = make_predictor(name, path, threads, metadata)
+        except CmsnetError as exc:
+            broken[name] = exc.message
+    return predictors, broken
+
+
+def _agreement(
+    predictors: Mapping[str, OrtPredictor | OpenVinoPredictor],
+    frames: Sequence[Frame],
+    images: np.ndarray,
+    labels: np.ndarray,
+    class_names: Sequence[str],
+    threshold: float,
+) -> tuple[dict[str, dict[str, Any]], list[str]]:
+    """Every runtime scored on the same frames, its raw outputs kept, then compared."""
+    recording = {n: _Recording(p) for n, p in predictors.items()}
+    scored = evaluate(
+        recording, frames, images, labels, class_names, keep_predictions=len(frames), progress=False
+    )
+    return agreement_report(scored, {n: r.raws for n, r in recording.items()}, threshold)
+
+
+def _latency(
+    predictors: Mapping[str, OrtPredictor | OpenVinoPredictor],
+    frame: np.ndarray,
+    iterations: int,
+    threads: int,
+) -> dict[str, dict[str, Any]]:
+    """Every runtime timed on the same frame, interleaved (batch 1, one warm-up run)."""
+    return time_interleaved(
+        {n: (p.raw, p.runtime) for n, p in predictors.items()},
+        {n: p.prepare(frame) for n, p in predictors.items()},
+        batch=1,
+        iterations=iterations,
+        warmup=1,
+        threads=threads,
+    )

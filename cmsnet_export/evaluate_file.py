@@ -16,8 +16,8 @@ from .checkpoint import load_checkpoint
 from .data.kamino import load_frames
 from .data.sample import resolve_data
 from .errors import CmsnetError
-from .evaluate import evaluate
 from .runtimes import OrtPredictor, Predictor, TorchPredictor
+from .scoring import evaluate
 
 
 def _predictor(
@@ -27,13 +27,9 @@ def _predictor(
         raise CmsnetError("model file not found", model)
     if model.suffix == ".onnx":
         predictor = OrtPredictor(model, metadata=metadata)
-        size = size or predictor.metadata.input.size
+        size = size or predictor.input_size()
         if size is None:
-            shape = predictor.session.get_inputs()[0].shape
-            dims = shape[1:3] if predictor.uint8_input else shape[2:4]
-            if not all(isinstance(d, int) for d in dims):
-                raise CmsnetError("the graph has no static input size; give --input HxW", model)
-            size = (int(dims[0]), int(dims[1]))
+            raise CmsnetError("the graph has no static input size; give --input HxW", model)
         return predictor, size, predictor.metadata.class_names
     ckpt = load_checkpoint(model)
     return TorchPredictor(ckpt.model), size or tuple(ckpt.config.input_size), ckpt.class_names  # type: ignore[return-value]

@@ -25,20 +25,20 @@ from typing import Any
 import numpy as np
 
 from .artefact_metadata import update_file
-from .bench import cpu_name, fresh_process_memory_mb, sha256
+from .bench import fresh_process_memory_mb, host_description, sha256
 from .checkpoint import Checkpoint, load_checkpoint
 from .data.kamino import Frame, load_frames
 from .data.sample import builtin_sample, resolve_data
 from .errors import CmsnetError
-from .evaluate import evaluate
 from .latency import peak_rss_mb, time_interleaved
-from .metrics import ConfusionMatrix, scores
+from .metrics import miou_drop_pp
 from .models import arrangement, count_macs, count_params, count_params_keras, layer_table
 from .models.cmsnet import DEFAULT_INPUT
 from .onnx_graph import conv_macs, io_description
 from .recipe import ModelRef, Recipe, load_recipe, recipe_as_dict
 from .report.markdown import write_markdown
 from .runtimes import OrtPredictor, TorchPredictor
+from .scoring import evaluate
 from .steps import STEPS, StepContext
 
 Log = Callable[[str], None]
@@ -360,10 +360,10 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
     report["accuracy"] = {
         "reference": ref.to_dict(),
         "artifact": art.to_dict(),
-        "miou_drop_pp": _drop(ref.overall.miou, art.overall.miou),
-        "miou_headline_drop_pp": _drop(ref.overall.miou_headline, art.overall.miou_headline),
+        "miou_drop_pp": miou_drop_pp(ref.overall.miou, art.overall.miou),
+        "miou_headline_drop_pp": miou_drop_pp(ref.overall.miou_headline, art.overall.miou_headline),
         "per_condition_drop_pp": {
-            tag: _drop(ref.per_condition[tag].miou, art.per_condition[tag].miou)
+            tag: miou_drop_pp(ref.per_condition[tag].miou, art.per_condition[tag].miou)
             for tag in ref.per_condition
         },
         "pixel_agreement": art.agreement,
@@ -440,10 +440,10 @@ def verification_record(
 ) -> dict[str, Any]:
     """The artefact's scores on the first few eval frames, for ``cmsnet-export verify``."""
     n = min(VERIFY_FRAMES, len(frames))
-    cm = ConfusionMatrix(len(class_names))
-    for i in range(n):
-        cm.update(labels[i], predictor(images[i : i + 1])[0])
-    s = scores(cm, class_names)
+    scored = evaluate(
+        {"artifact": predictor}, frames[:n], images[:n], labels[:n], class_names, progress=False
+    )
+    s = scored["artifact"].overall
     return {"frames": [f.rel for f in frames[:n]], "miou": s.miou, "pacc": s.pacc}
 
 
@@ -481,16 +481,10 @@ def _provenance(meta: dict[str, Any]) -> dict[str, Any]:
     return {"provenance": {k: v for k, v in meta["provenance"].items() if k != "layer_map"}}
 
 
-def _drop(reference: float | None, artifact: float | None) -> float | None:
-    if reference is None or artifact is None:
-        return None
-    return 100.0 * (reference - artifact)
-
-
 def environment(threads: int) -> dict[str, Any]:
     from importlib.metadata import PackageNotFoundError, version
 
-    packages = {}
+    packages: dict[str, str | None] = {}
     for name in (
         "cmsnet-export",
         "torch",
@@ -505,15 +499,9 @@ def environment(threads: int) -> dict[str, Any]:
             packages[name] = version(name)
         except PackageNotFoundError:
             packages[name] = None
-    import platform
-
     return {
         "packages": packages,
-        "python": platform.python_version(),
-        "cpu": cpu_name(),
-        "cores": os.cpu_count(),
-        "machine": platform.machine(),
+        **host_description(),
         "threads": threads,
         "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-        "host": platform.node(),
     }

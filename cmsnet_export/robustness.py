@@ -34,11 +34,12 @@ from .checkpoint import load_checkpoint
 from .data.kamino import load_frames, spread
 from .data.sample import resolve_data
 from .errors import CmsnetError
-from .evaluate import evaluate
+from .metrics import miou_drop_pp
 from .report.format import pct
 from .report.html import render_robustness_html
 from .report.plots import png_bytes, robustness_curves
 from .runtimes import OrtPredictor, Predictor, TorchPredictor
+from .scoring import evaluate
 
 #: Fog airlight (RGB): a slightly blue grey-white, as real fog looks on camera.
 AIRLIGHT = np.array([225.0, 228.0, 232.0], dtype=np.float32)
@@ -123,7 +124,7 @@ def robustness(
         return {
             "reference_miou": ref,
             "artifact_miou": art,
-            "drop_pp": None if ref is None or art is None else 100.0 * (ref - art),
+            "drop_pp": miou_drop_pp(ref, art),
             "agreement": res["artifact"].agreement,
         }
 
@@ -168,9 +169,8 @@ def _artifact_predictor(
 ) -> OrtPredictor:
     """The artefact's session, refused when its input size is not the reference's."""
     artifact = OrtPredictor(artifact_onnx, threads=threads, metadata=metadata)
-    shape = artifact.session.get_inputs()[0].shape
-    dims = shape[1:3] if artifact.uint8_input else shape[2:4]
-    if all(isinstance(d, int) for d in dims) and tuple(dims) != size:
+    dims = artifact.input_size()
+    if dims is not None and dims != size:
         raise CmsnetError(
             f"the artefact takes {dims[0]}×{dims[1]} frames but the checkpoint "
             f"{reference_checkpoint} was built for {size[0]}×{size[1]}; is it the right reference?",

@@ -19,12 +19,12 @@ from typing import Any
 import numpy as np
 
 from .data.kamino import Frame
-from .evaluate import Evaluation, evaluate
 from .latency import time_interleaved
 from .models.cmsnet import CMSNet
 from .pipeline import build_context
 from .recipe import Recipe, load_recipe
 from .runtimes import OrtPredictor, TorchPredictor
+from .scoring import Evaluation, evaluate
 from .steps import STEPS, StepContext
 from .steps.base import StepConfig
 

@@ -15,9 +15,9 @@ from collections.abc import Iterable
 
 import numpy as np
 import onnx
-import onnxruntime as ort
 from onnx import numpy_helper
 
+from ..bench import ort_session
 from .calibration import FrameReader
 
 
@@ -127,11 +127,12 @@ def measure_bias_corrections(
         augmented.graph.output.append(
             info if info is not None else onnx.helper.make_empty_tensor_value_info(name)
         )
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-    session = ort.InferenceSession(
-        augmented.SerializeToString(), options, providers=["CPUExecutionProvider"]
+    # unoptimised: fusion would remove the intermediate tensors the tapped graph reads
+    session = ort_session(
+        augmented.SerializeToString(),
+        threads,
+        providers=["CPUExecutionProvider"],
+        optimization="disabled",
     )
     output_names = [o.name for o in session.get_outputs()]
     deltas = {}

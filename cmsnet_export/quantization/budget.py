@@ -18,9 +18,9 @@ import numpy as np
 
 from ..data.kamino import Frame, spread
 from ..errors import RecipeError
-from ..evaluate import Evaluation, evaluate
-from ..metrics import Scores
+from ..metrics import Scores, miou_drop_pp
 from ..runtimes import OrtPredictor
+from ..scoring import Evaluation, evaluate
 from .notes import rounded, rounded_rows
 from .quantizer import QdqQuantizer
 
@@ -126,9 +126,10 @@ def _worst_condition(reference: Evaluation, candidate: Evaluation) -> tuple[str,
 
 
 def _drop_pp(reference: Scores, candidate: Scores) -> float:
-    if reference.miou is None or candidate.miou is None:
+    drop = miou_drop_pp(reference.miou, candidate.miou)
+    if drop is None:
         raise RecipeError("quantize.accuracy: no class present in the eval frames; no mIoU")
-    return (reference.miou - candidate.miou) * 100.0
+    return drop
 
 
 def _violations(acc: AccuracyConfig, reference: Evaluation, current: Evaluation) -> list[str]:

@@ -21,7 +21,7 @@ import numpy as np
 import onnx
 from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, create_calibrator
 
-from ..artefact_metadata import InputSpec, prepare_input
+from ..artefact_metadata import InputSpec, input_size, prepare_input
 from ..data.kamino import Frame
 from ..errors import RecipeError
 
@@ -157,8 +157,8 @@ class FrameReader(CalibrationDataReader):
                 f"calibration images must be N×H×W×3 uint8, got {images.dtype} {images.shape}"
             )
         dims = [d.dim_value if d.HasField("dim_value") else None for d in _shape(inp)]
-        hw = (dims[1], dims[2]) if self.uint8_input else (dims[2], dims[3])
-        if all(hw) and tuple(hw) != tuple(images.shape[1:3]):
+        hw = input_size(self.spec, dims)
+        if hw is not None and hw != tuple(images.shape[1:3]):
             raise RecipeError(
                 f"calibration frames are {images.shape[2]}×{images.shape[1]} but the graph "
                 f"input {self.input_name!r} is {hw[1]}×{hw[0]}"
