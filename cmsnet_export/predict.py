@@ -258,7 +258,7 @@ def _predict_video(
                 if writer is None:
                     final.parent.mkdir(parents=True, exist_ok=True)
                     h, w = panel.shape[:2]
-                    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+                    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter.fourcc(*"mp4v"), fps, (w, h))
                 writer.write(cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
             else:
                 frame_stem = stem / f"frame_{i:06d}"

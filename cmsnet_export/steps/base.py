@@ -18,6 +18,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict
 
 from ..data.kamino import Frame, KaminoSet
+from ..errors import RecipeError
 from ..models.cmsnet import CMSNet
 
 Level = Literal["torch", "export", "onnx"]
@@ -64,3 +65,14 @@ class StepContext:
     precision: str = "fp32"
     #: the reference's checkpoint sidecar (training facts; ``provenance`` of imported weights)
     model_meta: dict[str, Any] = field(default_factory=dict)
+
+    def fp32_graph(self, step: str) -> Path:
+        """The FP32 ONNX graph a precision step (``fp16``, ``quantize``) starts from; a recipe
+        that puts one before ``export`` or after the other gets the same words from both."""
+        if self.onnx_path is None:
+            raise RecipeError(f"{step} must come after export (there is no ONNX graph yet)")
+        if self.precision != "fp32":
+            raise RecipeError(
+                f"{step} needs an FP32 graph, but the current one is {self.precision}"
+            )
+        return self.onnx_path

@@ -103,11 +103,7 @@ def _elem_type(model: onnx.ModelProto, name: str) -> int | None:
 
 
 def apply(config: Fp16Config, ctx: StepContext) -> StepResult:
-    if ctx.onnx_path is None:
-        raise RecipeError("fp16 must come after export (there is no ONNX graph yet)")
-    if ctx.precision != "fp32":
-        raise RecipeError(f"fp16 converts an FP32 graph, but the current one is {ctx.precision}")
-    source = ctx.onnx_path
+    source = ctx.fp32_graph("fp16")
     original = onnx.load(str(source))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # one "truncated to 1e-07" warning per tiny weight

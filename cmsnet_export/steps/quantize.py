@@ -140,11 +140,7 @@ class QuantizeConfig(StepConfig):
 
 
 def apply(config: QuantizeConfig, ctx: StepContext) -> StepResult:
-    if ctx.onnx_path is None:
-        raise RecipeError("quantize must come after export (there is no ONNX graph yet)")
-    if ctx.precision != "fp32":
-        raise RecipeError(f"quantize needs an FP32 graph, but the current one is {ctx.precision}")
-    source = ctx.onnx_path
+    source = ctx.fp32_graph("quantize")
     tmp = ctx.workdir / "quantize.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
