@@ -19,10 +19,14 @@ import signal
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager, suppress
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import onnx
+import onnxruntime
+import torch
 
 from .artefact_metadata import update_file
 from .bench import cpu_name, fresh_process_memory_mb, sha256
@@ -37,6 +41,7 @@ from .models import arrangement, count_macs, count_params, count_params_keras, l
 from .models.cmsnet import DEFAULT_INPUT
 from .onnx_graph import conv_macs, io_description
 from .recipe import ModelRef, Recipe, load_recipe, recipe_as_dict
+from .report.html import write_html
 from .report.markdown import write_markdown
 from .runtimes import OrtPredictor, TorchPredictor
 from .steps import STEPS, StepContext
@@ -278,14 +283,59 @@ def build_context(recipe: Recipe, workdir: Path, log: Log = print) -> StepContex
     )
 
 
-def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
-    started = time.time()
-    ctx = build_context(recipe, workdir, log)
-    reference, data, input_size = ctx.reference, ctx.data, ctx.input_size
-    eval_frames, eval_images, eval_labels = ctx.load(ctx.eval_frames)
-    config = reference.config
-    step_reports = []
+@dataclass
+class StepsDone:
+    """What the recipe's steps left for the report: one record per step, and the conv MACs of
+    the PyTorch network they produced (ONNX-level steps no longer change it), so a run that
+    takes its FP32 export from elsewhere (a sweep's shared one) still reports them."""
+
+    reports: list[dict[str, Any]]
+    torch_macs: int
+
+
+@dataclass
+class Predictors:
+    """The unmodified PyTorch network and the artefact, at the recipe's threads, side by side."""
+
+    reference: TorchPredictor
+    artifact: OrtPredictor
+
+    @classmethod
+    def of(cls, recipe: Recipe, reference: Any, artifact: Path) -> Predictors:
+        lat = recipe.report.latency
+        return cls(
+            TorchPredictor(reference, name="pytorch", threads=lat.threads),
+            OrtPredictor(artifact, threads=lat.threads, providers=lat.providers),
+        )
+
+
+@dataclass
+class Built:
+    """A recipe's artefact built, scored and tidied in its folder: everything but its latency.
+
+    Plain data (no session, no network), so the timing phase may run in another process: a
+    sweep times each variant alone on its machine, after the parallel building is done.
+    """
+
+    recipe: Recipe
+    workdir: Path
+    artifact: Path
+    report: dict[str, Any]
+    results: dict[str, Any]
+    images: np.ndarray
+    labels: np.ndarray
+    seconds: float
+    peak_rss_mb: float
+
+
+def run_steps(
+    recipe: Recipe, ctx: StepContext, log: Log, done: StepsDone | None = None
+) -> StepsDone:
+    """Apply the recipe's steps in order; ``done``: the first ones already applied to ``ctx``."""
+    step_reports = list(done.reports) if done else []
     for i, step in enumerate(recipe.steps):
+        if i < len(step_reports):
+            continue
         log(f"step {i + 1}/{len(recipe.steps)}: {step.name}")
         t0 = time.time()
         result = STEPS[step.name].apply(step.config, ctx)
@@ -298,15 +348,25 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
                 "checks": result.checks,
             }
         )
+    macs = done.torch_macs if done else count_macs(ctx.model, ctx.input_size)  # type: ignore[arg-type]
+    return StepsDone(step_reports, macs)
+
+
+def model_facts(
+    recipe: Recipe, recipe_sha: str, ctx: StepContext, steps: StepsDone, eval_frames: list[Frame]
+) -> dict[str, Any]:
+    """The report's first half: what was built, from what, on which data (and the artefact's
+    fingerprints written into its metadata)."""
+    reference, data, input_size = ctx.reference, ctx.data, ctx.input_size
+    config = reference.config
     assert ctx.onnx_path is not None
     artifact = ctx.onnx_path
     fingerprints = _fingerprints(recipe, recipe_sha, ctx.model_meta)
     for path in {p for p in (artifact, ctx.float_onnx_path) if p is not None}:
         update_file(path, **fingerprints)
-    torch_model_macs = count_macs(ctx.model, input_size)  # type: ignore[arg-type]
     reference_layers = layer_table(reference, input_size)  # type: ignore[arg-type]
     onnx_macs = conv_macs(ctx.float_onnx_path or artifact)
-    report: dict[str, Any] = {
+    return {
         "name": recipe.name,
         "recipe": recipe_as_dict(recipe),
         "recipe_sha256": recipe_sha,
@@ -330,7 +390,7 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
             "params": count_params(reference),
             "params_keras": count_params_keras(reference),
             "macs": sum(r.macs for r in reference_layers),
-            "macs_artifact_torch": torch_model_macs,
+            "macs_artifact_torch": steps.torch_macs,
             "macs_artifact_onnx": onnx_macs,
             "layers": [
                 {"name": r.name, "kind": r.kind, "macs": r.macs, "params": r.params}
@@ -338,14 +398,24 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
             ],
             "input_shape": [1, 3, *input_size],
         },
-        "steps": step_reports,
+        "steps": steps.reports,
         "notes": ctx.notes,
     }
-    # --- accuracy: the unmodified PyTorch model vs the artefact in ONNX Runtime, same frames
-    lat = recipe.report.latency
-    ref_predictor = TorchPredictor(reference, name="pytorch", threads=lat.threads)
-    art_predictor = OrtPredictor(artifact, threads=lat.threads, providers=lat.providers)
-    graph_io = io_description(__import__("onnx").load(str(artifact), load_external_data=False))
+
+
+def measure_accuracy(
+    recipe: Recipe,
+    ctx: StepContext,
+    predictors: Predictors,
+    eval_frames: list[Frame],
+    eval_images: np.ndarray,
+    eval_labels: np.ndarray,
+    report: dict[str, Any],
+) -> dict[str, Any]:
+    """The unmodified PyTorch model vs the artefact in ONNX Runtime, same frames; returns the
+    evaluation results (report.html draws its examples from them)."""
+    ref_predictor, art_predictor = predictors.reference, predictors.artifact
+    graph_io = io_description(onnx.load(str(ctx.onnx_path), load_external_data=False))
     report["model"]["outputs"] = graph_io["outputs"]
     report["model"]["inputs"] = graph_io["inputs"]
     results = evaluate(
@@ -371,19 +441,72 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
     report["verification"] = verification_record(
         art_predictor, eval_frames, eval_images, eval_labels, ctx.class_names
     )
-    # --- latency, interleaved, same inputs and threads
+    return results
+
+
+def prune_files(ctx: StepContext) -> None:
+    """Keep the artefact, the FP32 export and what steps registered; drop intermediates."""
+    assert ctx.onnx_path is not None
+    keep = {ctx.onnx_path.name, *(p.name for p in ctx.extra_files.values())}
+    if ctx.float_onnx_path is not None:
+        keep.add(ctx.float_onnx_path.name)
+    for p in ctx.workdir.iterdir():
+        if p.name not in keep:
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+
+
+def build(
+    recipe: Recipe,
+    recipe_sha: str,
+    workdir: Path,
+    log: Log,
+    restore: Callable[[StepContext], StepsDone] | None = None,
+) -> tuple[Built, Predictors]:
+    """Every phase but latency: steps → model facts → accuracy → files pruned.
+
+    ``restore`` puts already-built steps into the context (a sweep's shared FP32 export) and
+    says which; the run goes on from the first step it did not do.
+    """
+    started = time.time()
+    ctx = build_context(recipe, workdir, log)
+    eval_frames, eval_images, eval_labels = ctx.load(ctx.eval_frames)
+    steps = run_steps(recipe, ctx, log, restore(ctx) if restore else None)
+    report = model_facts(recipe, recipe_sha, ctx, steps, eval_frames)
+    assert ctx.onnx_path is not None
+    predictors = Predictors.of(recipe, ctx.reference, ctx.onnx_path)
+    results = measure_accuracy(
+        recipe, ctx, predictors, eval_frames, eval_images, eval_labels, report
+    )
+    prune_files(ctx)
+    built = Built(
+        recipe,
+        workdir,
+        ctx.onnx_path,
+        report,
+        results,
+        eval_images,
+        eval_labels,
+        time.time() - started,
+        peak_rss_mb(),
+    )
+    return built, predictors
+
+
+def measure_latency(built: Built, predictors: Predictors, log: Log) -> None:
+    """Latency, interleaved, same inputs and threads; then the artefact's memory in a fresh
+    process. Nothing else should run on the machine meanwhile."""
+    report, lat = built.report, built.recipe.report.latency
+    ref_predictor, art_predictor = predictors.reference, predictors.artifact
     log("timing reference and artefact (interleaved)")
     report["latency"] = {"artifact": {}, "reference": {}}
-    runtime_name = f"onnxruntime {__import__('onnxruntime').__version__} " + ",".join(
+    runtime_name = f"onnxruntime {onnxruntime.__version__} " + ",".join(
         art_predictor.session.get_providers()
     )
-    import torch
-
     for batch in lat.batches:
         if isinstance(art_predictor.batch_dim, int) and art_predictor.batch_dim != batch:
             report["notes"].append(f"batch {batch} not timed: the graph has a static batch of 1")
             continue
-        frames_batch = np.stack([eval_images[i % len(eval_images)] for i in range(batch)])
+        frames_batch = np.stack([built.images[i % len(built.images)] for i in range(batch)])
         timed = time_interleaved(
             {
                 "reference": (ref_predictor.raw, f"pytorch {torch.__version__} eager"),
@@ -405,27 +528,40 @@ def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
         report["latency"]["reference"]["1"]["mean_ms"] / b1["mean_ms"] if b1 else None
     )
     report["memory"] = {
-        "runtime_mb": fresh_process_memory_mb(artifact, lat.providers, lat.threads),
+        "runtime_mb": fresh_process_memory_mb(built.artifact, lat.providers, lat.threads),
         "peak_rss_mb": 0.0,
     }
-    # --- files: keep the artefact, the FP32 export and what steps registered; drop intermediates
-    keep = {artifact.name, *(p.name for p in ctx.extra_files.values())}
-    if ctx.float_onnx_path is not None:
-        keep.add(ctx.float_onnx_path.name)
-    for p in workdir.iterdir():
-        if p.name not in keep:
-            shutil.rmtree(p) if p.is_dir() else p.unlink()
+
+
+def write_report(built: Built, seconds: float) -> None:
+    """report.json (with the kept files' hashes), report.md and report.html into the folder."""
+    report, workdir = built.report, built.workdir
     report["files"] = {
         p.name: {"bytes": p.stat().st_size, "sha256": sha256(p)} for p in sorted(workdir.iterdir())
     }
-    report["artifact_sha256"] = report["files"][artifact.name]["sha256"]
-    report["artifact_bytes"] = report["files"][artifact.name]["bytes"]
-    report["environment"] = environment(lat.threads)
-    report["seconds"] = round(time.time() - started, 1)
-    report["memory"]["peak_rss_mb"] = round(peak_rss_mb(), 1)
+    report["artifact_sha256"] = report["files"][built.artifact.name]["sha256"]
+    report["artifact_bytes"] = report["files"][built.artifact.name]["bytes"]
+    report["environment"] = environment(built.recipe.report.latency.threads)
+    report["seconds"] = round(seconds, 1)
+    report["memory"]["peak_rss_mb"] = round(max(built.peak_rss_mb, peak_rss_mb()), 1)
     (workdir / "report.json").write_text(json.dumps(report, indent=2))
     write_markdown(report, workdir / "report.md")
-    _write_html(report, results, eval_images, eval_labels, workdir)
+    write_html(
+        report, workdir / "report.html", examples=(built.images, built.labels, built.results)
+    )
+
+
+def time_and_write(built: Built, predictors: Predictors, log: Log) -> None:
+    """The last phases, latency then the report; the run's seconds leave out any wait between
+    :func:`build` and this (a sweep queues variants for the timing machine)."""
+    started = time.time()
+    measure_latency(built, predictors, log)
+    write_report(built, built.seconds + time.time() - started)
+
+
+def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
+    built, predictors = build(recipe, recipe_sha, workdir, log)
+    time_and_write(built, predictors, log)
 
 
 VERIFY_FRAMES = 4
@@ -445,14 +581,6 @@ def verification_record(
         cm.update(labels[i], predictor(images[i : i + 1])[0])
     s = scores(cm, class_names)
     return {"frames": [f.rel for f in frames[:n]], "miou": s.miou, "pacc": s.pacc}
-
-
-def _write_html(
-    report: dict[str, Any], results: Any, images: np.ndarray, labels: np.ndarray, workdir: Path
-) -> None:
-    from .report.html import write_html
-
-    write_html(report, workdir / "report.html", examples=(images, labels, results))
 
 
 def _fingerprints(recipe: Recipe, recipe_sha: str, meta: dict[str, Any]) -> dict[str, Any]:
