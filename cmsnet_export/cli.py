@@ -87,6 +87,30 @@ def run(
 
 
 @app.command()
+def sweep(
+    sweep_file: Annotated[
+        Path, typer.Argument(help="sweep YAML (a base recipe + axes, or recipes)")
+    ],
+    address: Annotated[str | None, typer.Option(help="Ray cluster: auto | ray://host:port")] = None,
+    out: Annotated[Path | None, typer.Option(help="output folder (default ./artifacts)")] = None,
+    max_parallel: Annotated[int | None, typer.Option("--max-parallel", min=1)] = None,
+    min_fps: Annotated[float | None, typer.Option("--min-fps")] = None,
+    max_miou_drop: Annotated[float | None, typer.Option("--max-miou-drop")] = None,
+    allow_mixed: Annotated[bool, typer.Option("--allow-mixed")] = False,
+) -> None:
+    """Every variant of a sweep on Ray (local by default); one compare table, Pareto plot, pick."""
+    from .sweep import run_sweep, summary_lines
+
+    result = run_sweep(
+        sweep_file, out, address, max_parallel, min_fps, max_miou_drop, allow_mixed, say
+    )
+    for line in summary_lines(result):
+        say(line)
+    if result["counts"]["failed"]:
+        raise typer.Exit(1)
+
+
+@app.command()
 def info(
     arrangement: Annotated[str, typer.Argument(help="CM0 … CM8")],
     classes: Annotated[int, typer.Option("--classes", min=2)] = 10,

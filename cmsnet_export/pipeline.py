@@ -181,6 +181,13 @@ def _publish(tmp: Path, final: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
+def publish(tmp: Path, final: Path) -> None:
+    """Put a folder finished elsewhere (a sweep's staging folder) at ``final``, as a run does."""
+    with output_lock(final):
+        _clean_stale(final)
+        _publish(tmp, final)
+
+
 class FrameCache:
     """Decodes each frame once at the model input size; steps and evaluation share it."""
 

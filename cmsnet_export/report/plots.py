@@ -233,6 +233,11 @@ def pareto_scatter(points: Sequence[Mapping[str, Any]]) -> Figure | None:
     ax = fig.add_subplot()
     front = sorted((p for p in pts if p.get("pareto")), key=lambda p: p["fps"])
     rest = [p for p in pts if not p.get("pareto")]
+    if any(p.get("precision") for p in pts):
+        _precision_markers(ax, front, rest)
+        rest, front_markers = [], False
+    else:
+        front_markers = True
     if rest:
         ax.scatter(
             [p["fps"] for p in rest],
@@ -250,14 +255,15 @@ def pareto_scatter(points: Sequence[Mapping[str, Any]]) -> Figure | None:
             alpha=0.5,
             zorder=1,
         )
-        ax.scatter(
-            [p["fps"] for p in front],
-            [100 * p["miou"] for p in front],
-            color=ARTIFACT_COLOUR,
-            marker="D",
-            label="Pareto front",
-            zorder=3,
-        )
+        if front_markers:
+            ax.scatter(
+                [p["fps"] for p in front],
+                [100 * p["miou"] for p in front],
+                color=ARTIFACT_COLOUR,
+                marker="D",
+                label="Pareto front",
+                zorder=3,
+            )
     for p in pts:
         ax.annotate(
             str(p["name"]),
@@ -272,6 +278,31 @@ def pareto_scatter(points: Sequence[Mapping[str, Any]]) -> Figure | None:
     ax.legend(frameon=False, fontsize="small")
     _style(ax)
     return fig
+
+
+#: One marker per precision (a sweep's Pareto plot), so FP32/FP16/INT8 read apart at a glance.
+PRECISION_MARKERS = {"fp32": "o", "fp16": "s", "int8": "^"}
+
+
+def _precision_markers(
+    ax: Any, front: list[Mapping[str, Any]], rest: list[Mapping[str, Any]]
+) -> None:
+    """Points marked by precision, coloured by whether they are on the Pareto front."""
+    for precision in sorted({str(p.get("precision")) for p in [*front, *rest]}):
+        for group, colour, where in (
+            (front, ARTIFACT_COLOUR, "front"),
+            (rest, REFERENCE_COLOUR, "dominated"),
+        ):
+            mine = [p for p in group if str(p.get("precision")) == precision]
+            if mine:
+                ax.scatter(
+                    [p["fps"] for p in mine],
+                    [100 * p["miou"] for p in mine],
+                    color=colour,
+                    marker=PRECISION_MARKERS.get(precision, "D"),
+                    label=f"{precision} ({where})",
+                    zorder=3 if group is front else 2,
+                )
 
 
 def robustness_curves(curves: Mapping[str, Sequence[Mapping[str, Any]]]) -> Figure | None:
