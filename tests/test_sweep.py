@@ -1,0 +1,232 @@
+"""``cmsnet-export sweep`` on a local two-CPU Ray, at the small input of the other end-to-end tests.
+
+One Ray instance serves the module (its start-up is the slow part). The first sweep has three
+variants sharing one FP32 export, one of them failing on purpose (an accuracy budget no int8
+graph can meet); a rerun of it and a sweep killed mid-way reuse that output folder.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import onnx
+import pytest
+from conftest import sensitive_cm3
+
+from cmsnet_export.checkpoint import save_checkpoint
+from cmsnet_export.cli import main
+
+ray = pytest.importorskip("ray")
+
+EXACT = (
+    "    - remove: {softmax: argmax, dropout: true}\n    - fuse_bn: {}\n    - export: {opset: 17}\n"
+)
+QUANTIZE = """
+  steps.quantize:
+    fp32: null
+    int8: {calibration: {frames: 4}}
+    impossible: {calibration: {frames: 4}, accuracy: {max_miou_drop: 100.0, min_pixel_agreement: 1.0, max_excluded: 0}}
+"""
+
+
+def write_sweep(path: Path, checkpoint: Path, data: Path, axes: str) -> Path:
+    path.write_text(
+        f"""name: {path.stem}
+base:
+  name: tiny
+  model: {{checkpoint: {checkpoint}}}
+  data: {{root: {data}, eval_split: test}}
+  steps:
+{EXACT}  report:
+    latency: {{iterations: 3, warmup: 1, batches: [1], threads: 1}}
+    examples: 2
+axes:{axes}"""
+    )
+    return path
+
+
+@pytest.fixture(scope="module")
+def cluster() -> str:
+    """A local Ray with two CPUs for the whole module; its address, for a second driver."""
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray.get_runtime_context().gcs_address
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def setup(tiny_data: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    base = tmp_path_factory.mktemp("sweep")
+    checkpoint = save_checkpoint(sensitive_cm3(), base / "cm3.safetensors")
+    return {
+        "base": base,
+        "out": base / "out",
+        "sweep": write_sweep(base / "three.yaml", checkpoint, tiny_data, QUANTIZE),
+        "checkpoint": checkpoint,
+        "data": tiny_data,
+    }
+
+
+def _sweep(path: Path, out: Path, *extra: str) -> tuple[int, dict]:
+    try:
+        main(["sweep", str(path), "--out", str(out), *extra])
+        code = 0
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    return code, json.loads((out / f"sweep-{path.stem}" / "sweep.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def first(cluster: str, setup: dict[str, Path]) -> tuple[int, dict]:
+    return _sweep(setup["sweep"], setup["out"], "--max-miou-drop", "100")
+
+
+def _variants(summary: dict) -> dict[str, dict]:
+    return {v["name"]: v for v in summary["variants"]}
+
+
+def test_a_failing_variant_is_reported_and_the_others_finish(first, setup) -> None:
+    code, summary = first
+    variants = _variants(summary)
+    assert code == 1
+    assert {n: v["status"] for n, v in variants.items()} == {
+        "tiny_fp32": "finished",
+        "tiny_int8": "finished",
+        "tiny_impossible": "failed",
+    }
+    error = variants["tiny_impossible"]["error"]
+    assert "tiny_impossible.yaml" in error and "pixel agreement" in error
+    out = setup["out"]
+    assert (out / "tiny_fp32" / "report.json").is_file()
+    assert (out / "tiny_int8" / "model.int8.onnx").is_file()
+    assert not (out / "tiny_impossible").exists()
+    assert "tiny_impossible | failed" in (out / "sweep-three" / "sweep.md").read_text()
+
+
+def test_the_pick_is_the_one_compare_gives(
+    first, setup, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _, summary = first
+    out = setup["out"]
+    capsys.readouterr()
+    main(["compare", str(out / "tiny_fp32"), str(out / "tiny_int8"), "--max-miou-drop", "100",
+          "--json"])  # fmt: skip
+    expected = json.loads(capsys.readouterr().out)
+    got = summary["compare"]
+    assert [r["name"] for r in got["rows"]] == [r["name"] for r in expected["rows"]]
+    assert [r["fps_1"] for r in got["rows"]] == [r["fps_1"] for r in expected["rows"]]
+    assert got["decision"]["best"] == expected["decision"]["best"] is not None
+    html = (out / "sweep-three" / "sweep.html").read_text()
+    assert "<svg" in html and "int8 (" in html and "fp32 (" in html  # a marker per precision
+    assert (out / "sweep-three" / "pareto.svg").is_file()
+
+
+def test_the_shared_export_is_built_once(first, setup) -> None:
+    _, summary = first
+    (export,) = summary["exports"]
+    assert export["status"] == "built" and len(export["used_by"]) == 3
+    assert len(export["reused_by"]) == 2 and export["built_for"] not in export["reused_by"]
+    logs = (setup["out"] / "sweep-three" / "logs").glob("*.log")
+    exported = sum(log.read_text().count("step 3/3: export") for log in logs)
+    assert exported == 1
+    reports = [
+        json.loads((setup["out"] / n / "report.json").read_text())
+        for n in ("tiny_fp32", "tiny_int8")
+    ]
+    assert reports[0]["steps"][:3] == reports[1]["steps"][:3]
+    graphs = [_graph(setup["out"] / n / "model.onnx") for n in ("tiny_fp32", "tiny_int8")]
+    assert graphs[0] == graphs[1]  # the same export (each file's metadata names its own recipe)
+    assert all(any("shared FP32 export" in n for n in r["notes"]) for r in reports)
+
+
+def _graph(path: Path) -> bytes:
+    model = onnx.load(str(path))
+    del model.metadata_props[:]
+    return model.SerializeToString()
+
+
+def _overlap(a: dict, b: dict) -> bool:
+    return a["node"] == b["node"] and a["start"] < b["end"] and b["start"] < a["end"]
+
+
+def test_timing_never_overlaps_other_work(first) -> None:
+    _, summary = first
+    phases = [p for v in summary["variants"] for p in v["phases"]]
+    phases += [e["phase"] for e in summary["exports"] if e["phase"]]
+    timings = [p for p in phases if p["phase"] == "timing"]
+    assert len(timings) == 2 and len([p for p in phases if p["phase"] == "build"]) == 2
+    for t in timings:
+        assert not [p for p in phases if p is not t and _overlap(t, p)]
+
+
+def test_a_rerun_skips_finished_variants(first, setup) -> None:
+    out = setup["out"]
+    before = {n: (out / n / "report.json").stat().st_mtime_ns for n in ("tiny_fp32", "tiny_int8")}
+    code, summary = _sweep(setup["sweep"], out)
+    variants = _variants(summary)
+    assert code == 1 and variants["tiny_impossible"]["status"] == "failed"
+    for name, mtime in before.items():
+        assert variants[name]["status"] == "skipped" and not variants[name]["phases"]
+        assert (out / name / "report.json").stat().st_mtime_ns == mtime
+    assert [e["status"] for e in summary["exports"]] == ["cached"]
+
+
+def test_a_killed_sweep_resumes(cluster: str, first, setup) -> None:
+    out = setup["out"]
+    axes = "\n  steps.quantize:\n    q2: {calibration: {frames: 2}}\n    q3: {calibration: {frames: 3}}\n"
+    sweep = write_sweep(setup["base"] / "killed.yaml", setup["checkpoint"], setup["data"], axes)
+    env = {**os.environ, "CMSNET_QUIET": "1"}
+    command = [sys.executable, "-m", "cmsnet_export", "sweep", str(sweep), "--out", str(out),
+               "--address", cluster, "--max-parallel", "1"]  # fmt: skip
+    driver = subprocess.Popen(
+        command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    reports = [out / n / "report.json" for n in ("tiny_q2", "tiny_q3")]
+    deadline = time.time() + 240
+    while not any(r.exists() for r in reports) and driver.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    driver.send_signal(signal.SIGKILL)
+    driver.wait()
+    done = [r for r in reports if r.exists()]
+    assert len(done) == 1, "the kill came after both variants had finished (or before any)"
+    mtime = done[0].stat().st_mtime_ns
+    code, summary = _sweep(sweep, out)
+    statuses = {v["name"]: v["status"] for v in summary["variants"]}
+    assert code == 0 and sorted(statuses.values()) == ["finished", "skipped"]
+    assert statuses[done[0].parent.name] == "skipped" and done[0].stat().st_mtime_ns == mtime
+    assert all(r.exists() for r in reports)
+    assert not list((out / ".sweep" / "staging").glob("*/*"))
+
+
+def test_bad_variants_are_refused_before_anything_runs(setup) -> None:
+    out = setup["base"] / "refused"
+    # the base has no quantize step: an axis naming one of its fields is an error
+    axes = "\n  steps.quantize.calibration.frames: [2, 3]\n  steps.quantize.per_channel: [true]\n"
+    sweep = write_sweep(setup["base"] / "bad.yaml", setup["checkpoint"], setup["data"], axes)
+    code, err = _refused(sweep, out)
+    assert code == 2 and err.count("\n") == 1
+    assert f"error: {sweep}: variant tiny_2_true: steps.quantize.calibration.frames: " in err
+    # the recipe schema itself, on the variant it expands to
+    axes = "\n  steps.quantize:\n    good: {calibration: {frames: 4}}\n    bad: {calibration: {frames: 0}}\n"
+    sweep = write_sweep(setup["base"] / "bad.yaml", setup["checkpoint"], setup["data"], axes)
+    code, err = _refused(sweep, out)
+    assert code == 2 and err.count("\n") == 1
+    assert f"error: {sweep}: variant tiny_bad: steps.3.quantize.calibration.frames" in err
+    assert not out.exists()
+
+
+def _refused(sweep: Path, out: Path) -> tuple[int, str]:
+    from cmsnet_export.progress import console
+
+    with console.capture() as captured:
+        try:
+            main(["sweep", str(sweep), "--out", str(out)])
+            code = 0
+        except SystemExit as exc:
+            code = int(exc.code or 0)
+    return code, captured.get()
