@@ -64,7 +64,7 @@ def summarise(
     allow_mixed: bool,
 ) -> dict[str, Any]:
     """sweep.json's content."""
-    variants = []
+    variants: list[dict[str, Any]] = []
     for v in plan.variants:
         o = run.outcomes[v.name]
         variants.append(

@@ -21,7 +21,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import ray
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
@@ -205,12 +205,13 @@ class SweepRun:
             elif entry["status"] == "building" or self._builds_running() >= self.max_parallel:
                 self.waiting.append(v)
             else:
-                meta, built = build_task.options(num_cpus=v.recipe.report.latency.threads).remote(
+                refs = build_task.options(num_cpus=v.recipe.report.latency.threads).remote(
                     str(v.path),
                     str(self.staging / v.name),
                     str(self.cache / "exports" / entry["key"]),
                     self._log_path(v.name),
                 )
+                meta, built = cast(list[Any], refs)  # num_returns=2: a list of two refs
                 self.in_flight[meta] = ("build", (v, built))
                 self.outcomes[v.name].status = "building"
         for node, queue in self.timing.items():
