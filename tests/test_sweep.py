@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -132,7 +133,7 @@ def test_the_shared_export_is_built_once(first, setup) -> None:
     assert export["status"] == "built" and len(export["used_by"]) == 3
     assert len(export["reused_by"]) == 2 and export["built_for"] not in export["reused_by"]
     logs = (setup["out"] / "sweep-three" / "logs").glob("*.log")
-    exported = sum(log.read_text().count("step 3/3: export") for log in logs)
+    exported = sum(len(re.findall(r"step 3/\d: export", log.read_text())) for log in logs)
     assert exported == 1
     reports = [
         json.loads((setup["out"] / n / "report.json").read_text())
@@ -159,7 +160,7 @@ def test_timing_never_overlaps_other_work(first) -> None:
     phases = [p for v in summary["variants"] for p in v["phases"]]
     phases += [e["phase"] for e in summary["exports"] if e["phase"]]
     timings = [p for p in phases if p["phase"] == "timing"]
-    assert len(timings) == 2 and len([p for p in phases if p["phase"] == "build"]) == 2
+    assert len(timings) == 2 and len([p for p in phases if p["phase"] == "build"]) == 3
     for t in timings:
         assert not [p for p in phases if p is not t and _overlap(t, p)]
 

@@ -72,7 +72,11 @@ def export_task(recipe_path: str, folder: str, built_for: str, log_path: str) ->
         record = build_export(recipe, Path(folder), built_for, log)
         return {"ok": True, "record": record, "phase": _phase("export", started)}
     except Exception as exc:
-        return {"ok": False, "error": _error(exc, recipe_path, log)}
+        return {
+            "ok": False,
+            "error": _error(exc, recipe_path, log),
+            "phase": _phase("export", started),
+        }
 
 
 @ray.remote(max_calls=1, num_returns=2)
@@ -90,7 +94,8 @@ def build_task(
         return {"ok": True, "phase": _phase("build", started)}, built
     except Exception as exc:
         shutil.rmtree(workdir, ignore_errors=True)
-        return {"ok": False, "error": _error(exc, recipe_path, log)}, None
+        error = _error(exc, recipe_path, log)
+        return {"ok": False, "error": error, "phase": _phase("build", started)}, None
 
 
 @ray.remote(max_calls=1)
@@ -106,7 +111,7 @@ def time_task(built: Built, final: str, log_path: str) -> dict[str, Any]:
         publish(built.workdir, Path(final))
         return {"ok": True, "phase": phase}
     except Exception as exc:
-        return {"ok": False, "error": _error(exc, final, log)}
+        return {"ok": False, "error": _error(exc, final, log), "phase": _phase("timing", started)}
     finally:
         shutil.rmtree(built.workdir, ignore_errors=True)
 
@@ -238,11 +243,12 @@ class SweepRun:
             return
         v, extra = what
         outcome = self.outcomes[v.name]
+        if result.get("phase"):  # a failed task's too: the report shows when it held the node
+            outcome.phases.append(result["phase"])
         if not result["ok"]:
             self.timing_busy.discard(extra if kind == "timing" else "")
             self._fail(v.name, result["error"])
             return
-        outcome.phases.append(result["phase"])
         if kind == "build":
             node = result["phase"]["node"]
             self.timing.setdefault(node, deque()).append((v, extra))
