@@ -18,12 +18,11 @@ from pathlib import Path
 
 import onnx
 import pytest
+import ray
 from conftest import sensitive_cm3
 
 from cmsnet_export.checkpoint import save_checkpoint
 from cmsnet_export.cli import main
-
-ray = pytest.importorskip("ray")
 
 EXACT = (
     "    - remove: {softmax: argmax, dropout: true}\n    - fuse_bn: {}\n    - export: {opset: 17}\n"
