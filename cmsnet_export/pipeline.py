@@ -25,7 +25,6 @@ from typing import Any
 
 import numpy as np
 import onnx
-import onnxruntime
 import torch
 
 from .artefact_metadata import update_file
@@ -506,9 +505,6 @@ def measure_latency(built: Built, predictors: Predictors, log: Log) -> None:
     ref_predictor, art_predictor = predictors.reference, predictors.artifact
     log("timing reference and artefact (interleaved)")
     report["latency"] = {"artifact": {}, "reference": {}}
-    runtime_name = f"onnxruntime {onnxruntime.__version__} " + ",".join(
-        art_predictor.session.get_providers()
-    )
     for batch in lat.batches:
         if isinstance(art_predictor.batch_dim, int) and art_predictor.batch_dim != batch:
             report["notes"].append(f"batch {batch} not timed: the graph has a static batch of 1")
@@ -517,7 +513,7 @@ def measure_latency(built: Built, predictors: Predictors, log: Log) -> None:
         timed = time_interleaved(
             {
                 "reference": (ref_predictor.raw, f"pytorch {torch.__version__} eager"),
-                "artifact": (art_predictor.raw, runtime_name),
+                "artifact": (art_predictor.raw, art_predictor.runtime),
             },
             {
                 "reference": ref_predictor.prepare(frames_batch),

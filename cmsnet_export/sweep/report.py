@@ -15,9 +15,9 @@ from typing import Any
 
 from ..errors import CmsnetError
 from ..report import plots
-from ..report.compare import compare, render_markdown
+from ..report.compare import compare
 from ..report.html import compare_table_rows, esc, figure_html, page, table_html
-from ..report.markdown import table
+from ..report.markdown import render_compare_markdown, table
 from .plan import SweepPlan, sweep_folder
 from .runner import SweepRun
 
@@ -174,7 +174,7 @@ def render_md(summary: dict[str, Any]) -> str:
         out += [f"No comparison: {comparison['error']}", ""]
     else:
         out += ["![mIoU vs FPS, one marker per precision](pareto.svg)", ""]
-        out += ["#" + render_markdown(comparison)]
+        out += ["#" + render_compare_markdown(comparison)]
     return "\n".join(out) + "\n"
 
 
