@@ -339,12 +339,7 @@ def bench(
     artefacts are exported).
     """
     path = Path(onnx_path)
-    if not path.is_file():
-        raise CmsnetError("ONNX file not found", path)
-    if iterations < 1 or warmup < 0:
-        raise CmsnetError("iterations must be ≥ 1 and warmup ≥ 0")
-    if not batches or any(b < 1 for b in batches):
-        raise CmsnetError(f"batch sizes must be ≥ 1, got {list(batches)}")
+    _check_arguments(path, iterations, warmup, batches)
     runner = LoadedModel(path, runtime, providers, threads)
     description = describe_input(runner, path)
     if description is None:
@@ -357,18 +352,7 @@ def bench(
     runner.run(random_input(runner.shape, runner.dtype, first, seed))
     # what the session holds once loaded and warmed on one frame: weights, arena, kernels
     runtime_mb = round(rss_mb() - runner.rss_loaded_mb, 1)
-    latency: dict[str, dict[str, Any]] = {}
-    skipped: dict[str, str] = {}
-    for batch in sorted(set(batches)):
-        if runner.batch_is_static() and runner.shape[0] != batch:
-            skipped[str(batch)] = (
-                f"not timed: the graph has a static batch of {runner.shape[0]} "
-                "(export with dynamic_batch: true to time other batch sizes)"
-            )
-            continue
-        x = random_input(runner.shape, runner.dtype, batch, seed)
-        samples = time_runs(runner.run, x, iterations, warmup)
-        latency[str(batch)] = stats(samples, batch, runner.runtime, threads)
+    latency, skipped = _time_batches(runner, batches, iterations, warmup, threads, seed)
     return {
         "kind": "cmsnet-bench",
         "version": 1,
@@ -391,6 +375,39 @@ def bench(
         "memory": {"runtime_mb": runtime_mb},
         "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
     }
+
+
+def _check_arguments(path: Path, iterations: int, warmup: int, batches: Sequence[int]) -> None:
+    if not path.is_file():
+        raise CmsnetError("ONNX file not found", path)
+    if iterations < 1 or warmup < 0:
+        raise CmsnetError("iterations must be ≥ 1 and warmup ≥ 0")
+    if not batches or any(b < 1 for b in batches):
+        raise CmsnetError(f"batch sizes must be ≥ 1, got {list(batches)}")
+
+
+def _time_batches(
+    runner: LoadedModel,
+    batches: Sequence[int],
+    iterations: int,
+    warmup: int,
+    threads: int,
+    seed: int,
+) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
+    """Statistics per batch size, and the batch sizes a static-batch graph cannot take."""
+    latency: dict[str, dict[str, Any]] = {}
+    skipped: dict[str, str] = {}
+    for batch in sorted(set(batches)):
+        if runner.batch_is_static() and runner.shape[0] != batch:
+            skipped[str(batch)] = (
+                f"not timed: the graph has a static batch of {runner.shape[0]} "
+                "(export with dynamic_batch: true to time other batch sizes)"
+            )
+            continue
+        x = random_input(runner.shape, runner.dtype, batch, seed)
+        samples = time_runs(runner.run, x, iterations, warmup)
+        latency[str(batch)] = stats(samples, batch, runner.runtime, threads)
+    return latency, skipped
 
 
 def fresh_process_memory_mb(

@@ -135,18 +135,7 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
                 x, y = augment_batch(images[idx], labels[idx], augment, rng)
                 for group in optimizer.param_groups:
                     group["lr"] = config.lr * (1 - step / total) ** 0.9
-                # BN frozen (eval mode): batch statistics of a few crops are noisier than the
-                # checkpoint's running ones, and train-mode BN drifted a tiny net away from its teacher
-                model.eval()
-                student = model.logits(x)
-                if config.targets == "distill":
-                    with torch.no_grad():
-                        target = _logits(teacher, x, student.shape[-2:])
-                    loss = (1 - config.alpha) * kl_to_teacher(student, target, config.temperature)
-                    if config.alpha:
-                        loss = loss + config.alpha * _label_loss(student, y)
-                else:
-                    loss = _label_loss(student, y)
+                loss = _loss(config, model, teacher, x, y)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
@@ -180,6 +169,25 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
             min(history, key=lambda r: r["kl"])["epoch"] if best is not None else len(epoch_seconds)
         ),
     }
+
+
+def _loss(
+    config: FinetuneOptions, model: CMSNet, teacher: CMSNet, x: torch.Tensor, y: torch.Tensor
+) -> torch.Tensor:
+    """Distillation (KL to the teacher's softened logits, optionally mixed with the labels'
+    cross-entropy by ``alpha``), or the labels alone."""
+    # BN frozen (eval mode): batch statistics of a few crops are noisier than the
+    # checkpoint's running ones, and train-mode BN drifted a tiny net away from its teacher
+    model.eval()
+    student = model.logits(x)
+    if config.targets != "distill":
+        return _label_loss(student, y)
+    with torch.no_grad():
+        target = _logits(teacher, x, student.shape[-2:])
+    loss = (1 - config.alpha) * kl_to_teacher(student, target, config.temperature)
+    if config.alpha:
+        loss = loss + config.alpha * _label_loss(student, y)
+    return loss
 
 
 def _label_loss(student: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:

@@ -240,17 +240,7 @@ def import_keras(
     path = Path(path)
     source = read_keras_weights(path)
     layers = keras_layers(arrangement(name))
-    wanted = {layer.name for layer in layers}
-    held = set(source.weights)
-    why = _wrong_arrangement(held, arrangement(name))
-    if why:
-        raise CheckpointError(why, path)
-    missing = [layer.name for layer in layers if layer.name not in held]
-    if missing:
-        raise CheckpointError(f"missing layer {_few(missing)} for {name.upper()}", path)
-    unexpected = sorted(held - wanted)
-    if unexpected:
-        raise CheckpointError(f"unexpected layers {_few(unexpected)} for {name.upper()}", path)
+    _check_layer_names(source, layers, name, path)
     classes = _classes(source, path)
     if num_classes is not None and num_classes != classes:
         raise CheckpointError(
@@ -262,30 +252,8 @@ def import_keras(
     tensors: dict[str, torch.Tensor] = {}
     layer_map: dict[str, str] = {}
     for layer in layers:
-        table = BN_VARS if layer.kind == "bn" else CONV_VARS
-        held_vars = source.weights[layer.name]
-        needed = {v for v, t in table.items() if f"{layer.module}.{t}" in state}
-        if layer.kind == "conv":  # a conv needs one kernel, named after its class
-            needed = {"bias"} & needed | (
-                {"kernel", "depthwise_kernel"} & set(held_vars) or {"kernel"}
-            )
-        for var in sorted(needed - set(held_vars)):
-            raise CheckpointError(f"layer {layer.name}: variable {var} missing", path)
-        for var in sorted(set(held_vars) - needed):
-            raise CheckpointError(f"layer {layer.name}: unexpected variable {var}", path)
-        for var, value in held_vars.items():
-            where = f"layer {layer.name}/{var}"
-            target = f"{layer.module}.{table[var]}"
-            array = _to_torch(var, value)
-            if tuple(array.shape) != tuple(state[target].shape):
-                needs = _keras_shape(var, tuple(state[target].shape))
-                raise CheckpointError(
-                    f"{where}: shape {tuple(value.shape)} in the file, {config.name} needs {needs}",
-                    path,
-                )
-            if not np.isfinite(array).all():
-                raise CheckpointError(f"{where}: NaN or Inf in the weights", path)
-            tensors[target] = torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32))
+        for var, target, tensor in _layer_tensors(source, layer, state, config.name, path):
+            tensors[target] = tensor
             layer_map[f"{layer.name}/{var}"] = target
     for key in state:
         if key.endswith("num_batches_tracked"):  # PyTorch's BN counter; Keras has none
@@ -313,6 +281,56 @@ def import_keras(
         path=path,
         meta={"provenance": provenance},
     )
+
+
+def _check_layer_names(source: KerasFile, layers: list[KerasLayer], name: str, path: Path) -> None:
+    """The file holds exactly the arrangement's layers: a file of another arrangement is named
+    as such, before any missing or extra layer is listed."""
+    held = set(source.weights)
+    why = _wrong_arrangement(held, arrangement(name))
+    if why:
+        raise CheckpointError(why, path)
+    missing = [layer.name for layer in layers if layer.name not in held]
+    if missing:
+        raise CheckpointError(f"missing layer {_few(missing)} for {name.upper()}", path)
+    unexpected = sorted(held - {layer.name for layer in layers})
+    if unexpected:
+        raise CheckpointError(f"unexpected layers {_few(unexpected)} for {name.upper()}", path)
+
+
+def _layer_tensors(
+    source: KerasFile,
+    layer: KerasLayer,
+    state: dict[str, torch.Tensor],
+    arrangement_name: str,
+    path: Path,
+) -> list[tuple[str, str, torch.Tensor]]:
+    """One Keras layer's variables as (variable, zoo key, tensor in PyTorch's layout), after
+    checking the layer holds exactly the variables, shapes and finite values the zoo needs."""
+    table = BN_VARS if layer.kind == "bn" else CONV_VARS
+    held_vars = source.weights[layer.name]
+    needed = {v for v, t in table.items() if f"{layer.module}.{t}" in state}
+    if layer.kind == "conv":  # a conv needs one kernel, named after its class
+        needed = {"bias"} & needed | ({"kernel", "depthwise_kernel"} & set(held_vars) or {"kernel"})
+    for var in sorted(needed - set(held_vars)):
+        raise CheckpointError(f"layer {layer.name}: variable {var} missing", path)
+    for var in sorted(set(held_vars) - needed):
+        raise CheckpointError(f"layer {layer.name}: unexpected variable {var}", path)
+    out = []
+    for var, value in held_vars.items():
+        where = f"layer {layer.name}/{var}"
+        target = f"{layer.module}.{table[var]}"
+        array = _to_torch(var, value)
+        if tuple(array.shape) != tuple(state[target].shape):
+            needs = _keras_shape(var, tuple(state[target].shape))
+            raise CheckpointError(
+                f"{where}: shape {tuple(value.shape)} in the file, {arrangement_name} needs {needs}",
+                path,
+            )
+        if not np.isfinite(array).all():
+            raise CheckpointError(f"{where}: NaN or Inf in the weights", path)
+        out.append((var, target, torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32))))
+    return out
 
 
 def _keras_shape(var: str, torch_shape: tuple[int, ...]) -> tuple[int, ...]:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import fnmatch
 import re
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -27,8 +27,8 @@ from torch import nn
 
 from ..data.kamino import normalise_batch
 from ..errors import RecipeError
-from ..models import layer_table
 from ..models.cmsnet import CMSNet
+from ..models.counting import LayerCount, layer_table
 from ..models.mobilenetv2 import InvertedResidual, MobileNetV2Backbone
 from .base import StepConfig, StepContext, StepResult
 
@@ -140,16 +140,48 @@ def apply(config: PruneConfig, ctx: StepContext) -> StepResult:
     groups = target_groups(model)
     ratios = _ratios(config, groups)
     protected = _protected(model, config.protect)
-    targets = {conv for convs in groups.values() for conv in convs}
-    ignored = [
-        m
-        for m in model.modules()
-        if isinstance(m, nn.Conv2d) and (m not in targets or m in protected)
-    ]
     ratio_dict = {conv: ratios[name] for name, convs in groups.items() for conv in convs}
     before = layer_table(model, ctx.input_size)
     names = {m: n for n, m in model.named_modules()}
-    widths_before = {names[c]: c.out_channels for convs in groups.values() for c in convs}
+    widths_before = {names[c]: c.out_channels for c in ratio_dict}
+    _prune(config, ctx, ratio_dict, protected)
+    after = layer_table(model, ctx.input_size)
+    channels = {
+        name: {"before": widths_before[name], "after": conv.out_channels}
+        for conv in ratio_dict
+        if (name := names[conv]) and conv.groups == 1
+    }
+    checks = _checks(config, ratios, sorted(names[m] for m in protected), before, after, channels)
+    macs_before, macs_after = checks["macs_before"], checks["macs_after"]
+    share = 100 * macs_after / macs_before
+    ctx.notes.append(
+        f"prune: the artefact is {model.config.name} with fewer channels (widths in the prune "
+        "step's checks.channels); the model block above describes the unpruned reference"
+    )
+    return StepResult(
+        summary=(
+            f"pruned channels ({config.importance}, round to {config.round_to}): conv MACs "
+            f"{macs_before / 1e9:.2f} → {macs_after / 1e9:.2f} G ({share:.1f} %), params "
+            f"{checks['params_before']:,} → {checks['params_after']:,}"
+        ),
+        checks=checks,
+    )
+
+
+def _prune(
+    config: PruneConfig,
+    ctx: StepContext,
+    ratio_dict: dict[nn.Conv2d, float],
+    protected: set[nn.Module],
+) -> None:
+    """Torch-Pruning's dependency graph removes the chosen channels and everything coupled to
+    them; every conv outside the targets (and every protected one) is left whole."""
+    model = ctx.model
+    ignored = [
+        m
+        for m in model.modules()
+        if isinstance(m, nn.Conv2d) and (m not in ratio_dict or m in protected)
+    ]
     # the dependency graph needs the structure only: tracing a full frame was ~10× slower
     example = torch.zeros(1, 3, 64, 64)
     output = model.output
@@ -169,31 +201,36 @@ def apply(config: PruneConfig, ctx: StepContext) -> StepResult:
         model.output = output
         model.zero_grad(set_to_none=True)
     model.eval()
-    after = layer_table(model, ctx.input_size)
+
+
+def _checks(
+    config: PruneConfig,
+    ratios: dict[str, float],
+    protected: list[str],
+    before: list[LayerCount],
+    after: list[LayerCount],
+    channels: dict[str, dict[str, int]],
+) -> dict[str, Any]:
+    """MACs and parameters per layer before and after, and the totals."""
     macs_before, macs_after = sum(r.macs for r in before), sum(r.macs for r in after)
-    params_after = {r.name: r for r in after}
+    rows_after = {r.name: r for r in after}
     layers = [
         {
             "name": r.name,
             "macs_before": r.macs,
-            "macs_after": params_after[r.name].macs,
+            "macs_after": rows_after[r.name].macs,
             "params_before": r.params,
-            "params_after": params_after[r.name].params,
+            "params_after": rows_after[r.name].params,
             "out_channels_before": r.out_shape[0],
-            "out_channels_after": params_after[r.name].out_shape[0],
+            "out_channels_after": rows_after[r.name].out_shape[0],
         }
         for r in before
     ]
-    channels = {
-        name: {"before": widths_before[name], "after": conv.out_channels}
-        for conv in ratio_dict
-        if (name := names[conv]) and conv.groups == 1
-    }
-    checks = {
+    return {
         "importance": config.importance,
         "ratios": ratios,
         "round_to": config.round_to,
-        "protected": sorted(names[m] for m in protected),
+        "protected": protected,
         "macs_before": macs_before,
         "macs_after": macs_after,
         "macs_share": macs_after / macs_before,
@@ -202,16 +239,3 @@ def apply(config: PruneConfig, ctx: StepContext) -> StepResult:
         "channels": channels,
         "layers": layers,
     }
-    share = 100 * macs_after / macs_before
-    ctx.notes.append(
-        f"prune: the artefact is {model.config.name} with fewer channels (widths in the prune "
-        "step's checks.channels); the model block above describes the unpruned reference"
-    )
-    return StepResult(
-        summary=(
-            f"pruned channels ({config.importance}, round to {config.round_to}): conv MACs "
-            f"{macs_before / 1e9:.2f} → {macs_after / 1e9:.2f} G ({share:.1f} %), params "
-            f"{checks['params_before']:,} → {checks['params_after']:,}"
-        ),
-        checks=checks,
-    )
