@@ -1,7 +1,7 @@
 # CM3 with 40 % of its expansion, pyramid and projection channels pruned (conv MACs 3.82 → 2.28 G
 # at 483×769), distilled back towards the unpruned network on the train split, then fused,
-# exported and quantized exactly as cm3_int8 (the same budget, fitted on val; the INT8 budget is measured against this pruned
-# network's own FP32 export; the report's reference is still the unpruned PyTorch CM3).
+# exported and quantized exactly as cm3_int8 (the same budget, fitted on val and measured against
+# this pruned network's own FP32 export; the report's reference is still the unpruned PyTorch CM3).
 name: cm3_pruned_int8
 model:
   checkpoint: ../artifacts/checkpoints/cm3.safetensors
