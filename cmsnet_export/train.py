@@ -24,7 +24,7 @@ from .config_io import load_yaml_model
 from .data.kamino import Frame, KaminoSet, load_frames, normalise_batch
 from .data.labelme import CLASSES
 from .data.sample import builtin_sample, resolve_data
-from .errors import CmsnetError
+from .errors import CheckpointError, CmsnetError
 from .models.cmsnet import ArrangementConfig, CMSNet, arrangement
 from .progress import console, progress_bar
 from .runtimes import TorchPredictor
@@ -63,6 +63,11 @@ class TrainConfig(BaseModel):
     data: DataConfig = DataConfig()
     output: Path = Path("artifacts/checkpoints/model.safetensors")
     init: Path | None = Field(None, description="checkpoint whose weights start the run")
+    init_from: Literal["all", "backbone"] = Field(
+        "all",
+        description="take every tensor of `init` (same arrangement shapes), or only its "
+        "MobileNetV2 backbone, the head starting fresh (CM1/CM2/CM4–CM8 from CM3 or CM0)",
+    )
     epochs: int = Field(30, ge=1)
     batch_size: int = Field(4, ge=1)
     lr: float = Field(0.007, gt=0)
@@ -185,6 +190,24 @@ def _load_resume(path: Path, model: CMSNet, optimizer: torch.optim.SGD, digest: 
 Split = tuple[list[Frame], np.ndarray, np.ndarray]
 
 
+def _initialise(model: CMSNet, init: Path, part: Literal["all", "backbone"]) -> None:
+    """Start from another checkpoint's weights: all of them, or its backbone only (the heads of
+    arrangements with other pyramids or a shortcut have other shapes). Every tensor taken must
+    match in name and shape, so a wrong file is refused before training, not half-loaded."""
+    source = load_checkpoint(init).model.state_dict()
+    target = model.state_dict()
+    keys = [k for k in target if part == "all" or k.startswith("backbone.")]
+    wrong = [k for k in keys if k not in source or source[k].shape != target[k].shape]
+    if wrong:
+        hint = " (init_from: backbone takes the backbone only)" if part == "all" else ""
+        raise CheckpointError(
+            f"{len(wrong)} tensor(s) of {model.config.name} missing or of another shape in it, "
+            f"e.g. {wrong[0]}{hint}",
+            init,
+        )
+    model.load_state_dict({k: source[k] for k in keys}, strict=part == "all")
+
+
 def train(config: TrainConfig, max_steps: int | None = None, log: Any = print) -> dict[str, Any]:
     """Train (or resume) and write the checkpoint; ``max_steps`` stops early (for tests/resume)."""
     torch.set_num_threads(config.threads)
@@ -195,7 +218,7 @@ def train(config: TrainConfig, max_steps: int | None = None, log: Any = print) -
     data, images, labels, val = _load_data(config, log)
     model = CMSNet(arch)
     if config.init is not None:
-        model.load_state_dict(load_checkpoint(config.init).model.state_dict())
+        _initialise(model, config.init, config.init_from)
     model.output = "logits"
     weights = _class_weights(config, labels)
     optimizer = torch.optim.SGD(

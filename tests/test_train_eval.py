@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 from conftest import REPO, TINY_INPUT
 
 from cmsnet_export.checkpoint import load_checkpoint
@@ -109,3 +110,38 @@ def test_shipped_cm3_evaluates_on_generated_frames(
     result = json.loads(capsys.readouterr().out)
     assert result["input_size"] == [483, 769] and result["frames"] == 2
     assert result["per_class"]["road"]["iou"] is not None
+
+
+def test_another_arrangement_starts_from_a_checkpoints_backbone(
+    tiny_data: Path, tiny_checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """CM5 (ASPP) cannot take CM3's head, so `init` alone is refused with one line naming the
+    file; `init_from: backbone` starts CM5 from CM3's MobileNetV2 and a fresh head."""
+    from safetensors.torch import load_file
+
+    path = tmp_path / "cm5.yaml"
+    path.write_text(
+        f"arrangement: CM5\ninput_size: [{TINY_INPUT[0]}, {TINY_INPUT[1]}]\n"
+        f"augment: {{crop: null}}\ndata: {{root: {tiny_data}}}\noutput: out/cm5.safetensors\n"
+        f"init: {tiny_checkpoint}\nepochs: 1\nbatch_size: 4\nlr: 1.0e-9\nweight_decay: 0\n"
+    )
+    with pytest.raises(SystemExit) as exc:
+        main(["train", str(path)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert f"{tiny_checkpoint}" in err and "init_from: backbone" in err
+    assert not (tmp_path / "out" / "cm5.safetensors").exists()
+
+    path.write_text(path.read_text() + "init_from: backbone\n")
+    main(["train", str(path), "--max-steps", "1"])
+    started = load_file(str(tmp_path / "out" / "cm5.resume.safetensors"))
+    source = dict(load_checkpoint(tiny_checkpoint).model.named_parameters())
+    backbone = [k for k in source if k.startswith("backbone.")]
+    assert len(backbone) > 100
+    for key in backbone:  # one step at lr 1e-9 leaves the weights where CM3 had them (BN's
+        # running statistics do move: the step runs in train mode)
+        assert torch.allclose(started[f"model.{key}"], source[key].detach(), atol=1e-6), key
+    # the classifier has CM3's shape too, but the head starts fresh: it was not taken
+    assert not torch.allclose(
+        started["model.classifier.weight"], source["classifier.weight"].detach()
+    )
