@@ -9,35 +9,17 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from typer import _click as click
 
-from .artefact_metadata import ArtefactMetadata, parse_classes, resolve_metadata
-from .bench import bench as time_artefact
-from .bench import parse_batches, write_bench
-from .check import check as check_runtimes
-from .checkpoint import save_checkpoint
-from .data.synth import generate
-from .describe import describe as describe_artefact
 from .errors import CmsnetError
-from .evaluate_file import evaluate_file
-from .info import describe as describe_arrangement
-from .keras_import import import_keras
-from .log_setup import quiet_onnxruntime, warnings_as_lines
-from .pipeline import run_recipe
-from .predict import predict as predict_labels
-from .recipe import json_schema
 from .report import console
-from .report.compare import compare as compare_reports
 from .report.console import say
-from .report.html import render_compare_html
-from .report.markdown import render_compare_markdown
-from .robustness import robustness as measure_robustness
-from .train import load_train_config
-from .train import train as train_model
-from .verify import verify as verify_folder
+
+if TYPE_CHECKING:  # the commands import what they run when they run: start-up stays fast
+    from .artefact_metadata import ArtefactMetadata
 
 app = typer.Typer(
     add_completion=False,
@@ -74,6 +56,8 @@ ClassesOption = Annotated[
 
 def _metadata(path: Path, input_format: str | None, classes: str | None) -> ArtefactMetadata | None:
     """The artefact's metadata (or the options standing in for it); ``None`` for a checkpoint."""
+    from .artefact_metadata import parse_classes, resolve_metadata
+
     if path.suffix != ".onnx":
         return None
     if input_format not in (None, "float_nchw", "uint8_nhwc"):
@@ -90,6 +74,8 @@ def run(
     out: Annotated[Path | None, typer.Option(help="output folder (default ./artifacts)")] = None,
 ) -> None:
     """Run a recipe: steps → ONNX artefact → report in OUT/<recipe name>/."""
+    from .pipeline import run_recipe
+
     console.print_run(run_recipe(recipe, data_root=data, out_dir=out, log=say))
 
 
@@ -125,6 +111,8 @@ def info(
     as_json: Annotated[bool, typer.Option("--json", help="one JSON object")] = False,
 ) -> None:
     """Parameters (PyTorch and Keras-style), conv MACs, output stride and the layer table."""
+    from .info import describe as describe_arrangement
+
     d = describe_arrangement(arrangement, classes, _size(input))
     if as_json:
         console.print_json(d)
@@ -140,6 +128,8 @@ def synth(
     size: Annotated[str, typer.Option(help="frame HxW")] = "1208x1920",
 ) -> None:
     """Generate Kamino-format scenes (LabelMe JSON with embedded JPEG, layout, manifest)."""
+    from .data.synth import generate
+
     console.print_synth(frames, generate(out_dir, frames=frames, seed=seed, size=_size(size)))
 
 
@@ -149,6 +139,9 @@ def train(
     max_steps: Annotated[int | None, typer.Option(help="stop after this step (resumable)")] = None,
 ) -> None:
     """Train an arrangement on a Kamino root's train split (CPU), resumable; writes safetensors."""
+    from .train import load_train_config
+    from .train import train as train_model
+
     cfg = load_train_config(config)
     result = train_model(cfg, max_steps=max_steps, log=say)
     if result["finished"]:
@@ -168,6 +161,9 @@ def import_keras_(
     ] = "483x769",
 ) -> None:
     """Keras/TensorFlow CMSNet weights → a checkpoint (+ sidecar with provenance), no TensorFlow."""
+    from .checkpoint import save_checkpoint
+    from .keras_import import import_keras
+
     if out.suffix != ".safetensors":
         raise CmsnetError("--out must end in .safetensors", out)
     ckpt = import_keras(weights, arrangement, classes, _size(input))
@@ -190,6 +186,8 @@ def eval_(
     classes: ClassesOption = None,
 ) -> None:
     """Every metric per class, overall and per condition, on a split of a Kamino tree."""
+    from .evaluate_file import evaluate_file
+
     metadata = _metadata(model, input_format, classes) if model.is_file() else None
     result = evaluate_file(
         model, data, split, frames, _size(input) if input else None, strict, say, metadata
@@ -226,6 +224,10 @@ def compare(
     ] = False,
 ) -> None:
     """One table of every artefact, the Pareto front, and the best variant under constraints."""
+    from .report.compare import compare as compare_reports
+    from .report.html import render_compare_html
+    from .report.markdown import render_compare_markdown
+
     result = compare_reports(reports, min_fps, max_miou_drop, sort, allow_mixed)
     if md is not None:
         md.write_text(render_compare_markdown(result), encoding="utf-8")
@@ -261,6 +263,8 @@ def check(
     classes: ClassesOption = None,
 ) -> None:
     """Same frames in every runtime present; exit 1 if one disagrees with ONNX Runtime CPU."""
+    from .check import check as check_runtimes
+
     result = check_runtimes(
         artifact,
         data,
@@ -297,6 +301,9 @@ def bench(
     ] = None,
 ) -> None:
     """Time an artefact on this machine (numpy + a runtime only); JSON for `compare`."""
+    from .bench import bench as time_artefact
+    from .bench import parse_batches, write_bench
+
     result = time_artefact(
         artifact,
         runtime,
@@ -327,6 +334,8 @@ def robustness(
     classes: ClassesOption = None,
 ) -> None:
     """Fog and Gaussian-noise curves: reference vs artefact mIoU at increasing severity."""
+    from .robustness import robustness as measure_robustness
+
     try:
         parsed = [float(v) for v in levels.split(",") if v.strip()]
     except ValueError:
@@ -352,6 +361,8 @@ def verify(
     folder: Annotated[Path, typer.Argument(help="an artefact folder (report.json inside)")],
 ) -> None:
     """Re-hash the artefact and re-check its accuracy on a few frames against its report."""
+    from .verify import verify as verify_folder
+
     console.print_verified(folder, verify_folder(folder))
 
 
@@ -361,6 +372,8 @@ def describe(
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """What an artefact says about itself: metadata, I/O, ops, MACs, size, each conv's precision."""
+    from .describe import describe as describe_artefact
+
     result = describe_artefact(artifact)
     if as_json:
         console.print_json(result)
@@ -390,6 +403,8 @@ def predict(
     classes: ClassesOption = None,
 ) -> None:
     """Colourised labels (the report's palette) for the team's own images and videos."""
+    from .predict import predict as predict_labels
+
     if runtime not in ("onnxruntime", "openvino"):
         raise CmsnetError(f"--runtime: expected onnxruntime or openvino, got {runtime!r}")
     result = predict_labels(
@@ -414,10 +429,14 @@ def predict(
 @app.command()
 def schema() -> None:
     """Print the recipe JSON Schema (for editors)."""
+    from .recipe import json_schema
+
     console.print_json(json_schema(), indent=2)
 
 
 def main(argv: list[str] | None = None) -> None:
+    from .log_setup import quiet_onnxruntime, warnings_as_lines
+
     args = list(sys.argv[1:] if argv is None else argv)
     if args and args[0].endswith((".yaml", ".yml")):
         args.insert(0, "run")
