@@ -105,6 +105,28 @@ def _read_tensors(path: Path, allow_pickle: bool) -> tuple[dict[str, torch.Tenso
     return tensors, header
 
 
+def recorded_arrangement(path: str | Path) -> str | None:
+    """The arrangement name a checkpoint records, read from its header or sidecar alone.
+
+    A sweep validates dozens of variants before anything runs; reading the weights of each to
+    learn that a variant pairs CM4 weights with ``model.arrangement: CM5`` would cost seconds per
+    variant, the header costs nothing. ``None``: the file records none (or is not safetensors).
+    """
+    path = Path(path)
+    if path.suffix == ".safetensors" and path.is_file():
+        try:
+            with safe_open(str(path), "pt") as handle:
+                raw = (handle.metadata() or {}).get("arrangement")
+            if raw:
+                return str(ArrangementConfig.model_validate_json(raw).name)
+        except (SafetensorError, OSError, ValueError):
+            return None  # load_checkpoint says what is wrong with the file when it runs
+    try:
+        return str(json.loads(sidecar_path(path).read_text())["arrangement"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def load_checkpoint(
     path: str | Path,
     expected: ArrangementConfig | None = None,

@@ -8,22 +8,27 @@ annotation limits it. ``labels`` trains on the ground truth alone.
 
 The KL to the teacher and the label agreement with it are measured on held-out frames (``val``)
 before and after every epoch; with ``keep_best`` the epoch closest to the teacher there is kept
-(early stopping that never looks at the eval split).
+(early stopping that never looks at the eval split). State is saved after every epoch, so an
+interrupted run of the same recipe resumes at its last finished epoch.
 """
 
 from __future__ import annotations
 
 import copy
+import hashlib
 import math
+import os
 import time
-from typing import TYPE_CHECKING, Any, Literal
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal, cast
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .data.kamino import normalise_batch
+from .data.kamino import load_frames, normalise_batch
+from .data.sample import builtin_sample
 from .errors import CmsnetError
 from .models.cmsnet import CMSNet
 from .progress import progress_bar
@@ -33,10 +38,27 @@ if TYPE_CHECKING:  # the steps package imports this module: no import back at ru
     from .steps.base import StepContext
 
 
+#: the generator seed of a fine-tune's extra frames is this plus the recipe's seed: never the
+#: built-in sample's own (0), so no extra frame is an eval frame of the recipe
+GENERATED_SEED = 100
+
+
 class FrameSelection(BaseModel):
     model_config = ConfigDict(extra="forbid")
     split: str = "train"
     count: int | None = Field(default=None, ge=1, description="at most this many (default: all)")
+
+
+class TrainFrames(FrameSelection):
+    """The fine-tune's own frames: a split of the recipe's data, plus generated ones.
+
+    Distillation needs no annotation (the teacher labels every pixel), so a small train split can
+    be extended with frames of the Kamino-format generator at the model's input size, seeded.
+    """
+
+    generated: int = Field(
+        0, ge=0, description="extra generated frames (seed 100 + the recipe's seed)"
+    )
 
 
 class FinetuneOptions(BaseModel):
@@ -52,7 +74,7 @@ class FinetuneOptions(BaseModel):
     )
     temperature: float = Field(2.0, gt=0, description="softens both distributions (distill)")
     alpha: float = Field(0.0, ge=0, le=1, description="weight of the labels' CE (distill)")
-    frames: FrameSelection = FrameSelection()
+    frames: TrainFrames = TrainFrames()
     val: FrameSelection | None = Field(
         FrameSelection(split="val", count=8),
         description="held-out frames for KL/agreement with the teacher per epoch; null: none",
@@ -101,10 +123,55 @@ def agreement_with_teacher(model: CMSNet, teacher: CMSNet, images: np.ndarray) -
     return {"kl": kl / len(images), "agreement": same / len(images)}
 
 
+class _Resume:
+    """The fine-tune's state at its last finished epoch, in ``ctx.resume_dir``.
+
+    The file is named by a hash of the options, the seed and the exact student and teacher
+    weights the fine-tune starts from, so a rerun of the same recipe picks it up and any change
+    upstream (another checkpoint, prune ratio, lr) starts afresh. Every step draws its batch
+    from ``(seed, step)`` and the optimizer's momentum is saved with the weights, so a resumed
+    run ends where an uninterrupted one would.
+    """
+
+    def __init__(self, ctx: StepContext, config: FinetuneOptions) -> None:
+        self.path: Path | None = None
+        if ctx.resume_dir is None:
+            return
+        digest = hashlib.sha256(f"{config.model_dump_json()}|{ctx.seed}".encode())
+        for net in (ctx.model, ctx.reference):
+            for name, tensor in net.state_dict().items():
+                digest.update(name.encode())
+                digest.update(tensor.detach().contiguous().numpy().tobytes())
+        self.path = ctx.resume_dir / f"finetune-{digest.hexdigest()[:16]}.pt"
+
+    def load(self) -> dict[str, Any] | None:
+        if self.path is None or not self.path.is_file():
+            return None
+        try:
+            return cast(dict[str, Any], torch.load(self.path, weights_only=True))
+        except Exception:  # a file cut short by a kill mid-write cannot happen (atomic), but
+            return None  # an unreadable one is only lost progress: start afresh
+
+    def save(self, state: dict[str, Any]) -> None:
+        if self.path is None:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_suffix(".tmp")
+        torch.save(state, tmp)
+        os.replace(tmp, self.path)
+
+
 def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
     """Fine-tune ``ctx.model`` in place; returns the numbers for the report."""
     selected = ctx.data.split(config.frames.split)[: config.frames.count]
     frames, images, labels = ctx.load(selected)
+    if config.frames.generated:
+        extra = builtin_sample(
+            config.frames.generated, GENERATED_SEED + ctx.seed, ctx.input_size
+        ).frames
+        extra, more, more_labels = load_frames(extra, ctx.input_size)
+        frames = [*frames, *extra]
+        images, labels = np.concatenate([images, more]), np.concatenate([labels, more_labels])
     if len(images) < 2:
         raise CmsnetError(f"fine-tuning needs at least 2 usable {config.frames.split} frames")
     val_images = (
@@ -117,18 +184,35 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
     augment = AugmentConfig.model_validate({"crop": config.crop})
     threads = torch.get_num_threads()
     torch.set_num_threads(ctx.threads)
-    history: list[dict[str, float]] = []
-    if val_images is not None:
-        history.append({"epoch": 0, **agreement_with_teacher(model, teacher, val_images)})
-    best = (history[0]["kl"], copy.deepcopy(model.state_dict())) if config.keep_best else None
-    epoch_seconds: list[float] = []
+    resume = _Resume(ctx, config)
+    state = resume.load()
+    if state is not None:
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        ctx.log(f"fine-tune: resumed at step {state['step']} of {total} ({resume.path})")
+    else:
+        history = (
+            [{"epoch": 0, **agreement_with_teacher(model, teacher, val_images)}]
+            if val_images is not None
+            else []
+        )
+        state = {
+            "step": 0,
+            "history": history,
+            "epoch_seconds": [],
+            "wall": 0.0,
+            "cpu": 0.0,
+            "best_kl": history[0]["kl"] if config.keep_best else None,
+            "best": copy.deepcopy(model.state_dict()) if config.keep_best else None,
+        }
+    resumed_from = state["step"]
     wall, cpu = time.perf_counter(), time.process_time()
     epoch_start = wall
     loss = torch.zeros(())
     try:
         with progress_bar() as bar:
-            task = bar.add_task("fine-tuning", total=total, info="")
-            for step in range(total):
+            task = bar.add_task("fine-tuning", total=total, completed=resumed_from, info="")
+            for step in range(resumed_from, total):
                 rng = np.random.default_rng([ctx.seed, step])
                 size = max(2, min(config.batch_size, len(images)))
                 idx = rng.choice(len(images), size=size, replace=False)
@@ -142,31 +226,48 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
                 bar.update(task, advance=1, info=f"loss {loss.item():.4f}")
                 if (step + 1) % per_epoch == 0 or step + 1 == total:
                     now = time.perf_counter()
-                    epoch_seconds.append(round(now - epoch_start, 2))
+                    state["epoch_seconds"].append(round(now - epoch_start, 2))
                     epoch_start = now
                     if val_images is not None:
                         row = agreement_with_teacher(model, teacher, val_images)
-                        history.append({"epoch": len(epoch_seconds), **row})
-                        if best is not None and row["kl"] < best[0]:
-                            best = (row["kl"], copy.deepcopy(model.state_dict()))
+                        state["history"].append({"epoch": len(state["epoch_seconds"]), **row})
+                        if state["best"] is not None and row["kl"] < state["best_kl"]:
+                            state["best_kl"] = row["kl"]
+                            state["best"] = copy.deepcopy(model.state_dict())
+                    done = time.perf_counter()
+                    state.update(
+                        step=step + 1,
+                        model=model.state_dict(),
+                        optimizer=optimizer.state_dict(),
+                        wall=state["wall"] + done - wall,
+                        cpu=state["cpu"] + time.process_time() - cpu,
+                    )
+                    wall, cpu = done, time.process_time()
+                    if step + 1 < total:
+                        resume.save(state)
     finally:
         torch.set_num_threads(threads)
         model.eval()
-    if best is not None:
-        model.load_state_dict(best[1])
+    if state["best"] is not None:
+        model.load_state_dict(state["best"])
+    history = state["history"]
     return {
         "frames": len(frames),
+        "generated_frames": config.frames.generated,
         "split": config.frames.split,
         "steps": total,
+        "resumed_from_step": resumed_from,
         "targets": config.targets,
         "final_loss": float(loss.detach()),
-        "epoch_seconds": epoch_seconds,
-        "wall_seconds": round(time.perf_counter() - wall, 1),
-        "cpu_seconds": round(time.process_time() - cpu, 1),
+        "epoch_seconds": state["epoch_seconds"],
+        "wall_seconds": round(state["wall"], 1),
+        "cpu_seconds": round(state["cpu"], 1),
         "threads": ctx.threads,
         "val": history,
         "kept_epoch": (
-            min(history, key=lambda r: r["kl"])["epoch"] if best is not None else len(epoch_seconds)
+            min(history, key=lambda r: r["kl"])["epoch"]
+            if state["best"] is not None
+            else len(state["epoch_seconds"])
         ),
     }
 

@@ -180,6 +180,11 @@ def _publish(tmp: Path, final: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
+def resume_folder(final: Path) -> Path:
+    """Beside the artefact folder ``final``: the state an interrupted run of it resumes from."""
+    return final.parent / f".{final.name}.resume"
+
+
 def publish(tmp: Path, final: Path) -> None:
     """Put a folder finished elsewhere (a sweep's staging folder) at ``final``, as a run does."""
     with output_lock(final):
@@ -229,8 +234,9 @@ def run_recipe(
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
         try:
-            _run(recipe, recipe_sha, tmp, log)
+            _run(recipe, recipe_sha, tmp, log, resume_folder(final))
             _publish(tmp, final)
+            shutil.rmtree(resume_folder(final), ignore_errors=True)
         except CmsnetError as exc:
             if exc.path is not None:
                 raise
@@ -467,14 +473,17 @@ def build(
     workdir: Path,
     log: Log,
     restore: Callable[[StepContext], StepsDone] | None = None,
+    resume_dir: Path | None = None,
 ) -> tuple[Built, Predictors]:
     """Every phase but latency: steps → model facts → accuracy → files pruned.
 
     ``restore`` puts already-built steps into the context (a sweep's shared FP32 export) and
-    says which; the run goes on from the first step it did not do.
+    says which; the run goes on from the first step it did not do. ``resume_dir``: where the
+    fine-tune keeps its per-epoch state (:attr:`StepContext.resume_dir`).
     """
     started = time.time()
     ctx = build_context(recipe, workdir, log)
+    ctx.resume_dir = resume_dir
     eval_frames, eval_images, eval_labels = ctx.load(ctx.eval_frames)
     steps = run_steps(recipe, ctx, log, restore(ctx) if restore else None)
     report = model_facts(recipe, recipe_sha, ctx, steps, eval_frames)
@@ -562,8 +571,8 @@ def time_and_write(built: Built, predictors: Predictors, log: Log) -> None:
     write_report(built, built.seconds + time.time() - started)
 
 
-def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log) -> None:
-    built, predictors = build(recipe, recipe_sha, workdir, log)
+def _run(recipe: Recipe, recipe_sha: str, workdir: Path, log: Log, resume: Path) -> None:
+    built, predictors = build(recipe, recipe_sha, workdir, log, resume_dir=resume)
     time_and_write(built, predictors, log)
 
 

@@ -13,6 +13,7 @@ from conftest import TINY_INPUT, write_recipe
 from onnx import numpy_helper
 
 from cmsnet_export.cli import main
+from cmsnet_export.data import scan_kamino
 from cmsnet_export.finetune import agreement_with_teacher
 from cmsnet_export.models import build, layer_table
 from cmsnet_export.pipeline import build_context
@@ -21,7 +22,7 @@ from cmsnet_export.steps import STEPS
 
 PRUNED = """  - remove: {softmax: argmax, dropout: true}
   - prune: {ratio: 0.3, importance: bn_scale, protect: ['backbone.blocks.16*']}
-  - finetune: {steps: 2, batch_size: 2, crop: null, val: {split: val, count: 2}}
+  - finetune: {steps: 2, batch_size: 2, crop: null, frames: {generated: 3}, val: {split: val, count: 2}}
   - fuse_bn: {}
   - export: {opset: 17}
 """
@@ -84,6 +85,10 @@ def test_pruned_recipe_exports_with_the_reported_widths(
     assert labels.shape == (1, *TINY_INPUT)
     tuned = next(s for s in report["steps"] if s["name"] == "finetune")["checks"]
     assert tuned["steps"] == 2 and len(tuned["epoch_seconds"]) == 1 and len(tuned["val"]) == 2
+    # the train split plus three generated frames, which the teacher labels
+    train = len(scan_kamino(tiny_data).split("train"))
+    assert tuned["generated_frames"] == 3 and tuned["frames"] == train + 3
+    assert f"on {train} train + 3 generated frames" in report["steps"][2]["changed"]
 
 
 def test_distillation_brings_the_pruned_network_closer_to_its_teacher(
@@ -190,3 +195,40 @@ def test_pruning_benchmark_runs_at_tiny_size(
     shares = [float(r.split(" | ")[4]) for r in rows]  # conv MACs % of the unpruned export
     assert shares[0] == 100.0 and shares[1] == shares[2] and 100 > shares[1] > shares[3] > 0
     assert plot.stat().st_size > 1000
+
+
+def test_an_interrupted_finetune_resumes_where_it_stopped(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import torch
+
+    steps = PRUNED.replace("{steps: 2, batch_size: 2,", "{epochs: 3, batch_size: 2,")
+    for name in ("straight", "killed"):
+        write_recipe(tmp_path / f"{name}.yaml", tiny_checkpoint, tiny_data, steps)
+    out = tmp_path / "out"
+    main([str(tmp_path / "straight.yaml"), "--out", str(out)])
+    straight = json.loads((out / "straight" / "report.json").read_text())
+    tuned = next(s for s in straight["steps"] if s["name"] == "finetune")["checks"]
+    per_epoch, calls = tuned["steps"] // 3, []
+    real_step = torch.optim.SGD.step
+
+    def interrupted(self, *args, **kwargs):  # Ctrl-C in the second epoch
+        calls.append(1)
+        if len(calls) == per_epoch + 2:
+            raise KeyboardInterrupt
+        return real_step(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.SGD, "step", interrupted)
+    with pytest.raises(SystemExit) as stopped:
+        main([str(tmp_path / "killed.yaml"), "--out", str(out)])
+    assert stopped.value.code == 130 and not (out / "killed").exists()
+    assert len(list((out / ".killed.resume").glob("finetune-*.pt"))) == 1
+    monkeypatch.setattr(torch.optim.SGD, "step", real_step)
+    main([str(tmp_path / "killed.yaml"), "--out", str(out)])
+    resumed = json.loads((out / "killed" / "report.json").read_text())
+    again = next(s for s in resumed["steps"] if s["name"] == "finetune")["checks"]
+    assert again["resumed_from_step"] == per_epoch and tuned["resumed_from_step"] == 0
+    for a, b in zip(again["val"], tuned["val"], strict=True):  # as if never interrupted
+        assert a["kl"] == pytest.approx(b["kl"], rel=1e-4, abs=1e-7)
+    assert again["final_loss"] == pytest.approx(tuned["final_loss"], rel=1e-4)
+    assert len(again["epoch_seconds"]) == 3 and not (out / ".killed.resume").exists()

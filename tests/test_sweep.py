@@ -217,6 +217,12 @@ def test_bad_variants_are_refused_before_anything_runs(setup) -> None:
     code, err = _refused(sweep, out)
     assert code == 2 and err.count("\n") == 1
     assert f"error: {sweep}: variant tiny_bad: steps.3.quantize.calibration.frames" in err
+    # CM3 weights under another arrangement's name: caught from the header, not in a Ray task
+    axes = "\n  model.arrangement: [CM3, CM5]\n"
+    sweep = write_sweep(setup["base"] / "bad.yaml", setup["checkpoint"], setup["data"], axes)
+    code, err = _refused(sweep, out)
+    assert code == 2 and err.count("\n") == 1
+    assert "variant tiny_CM5: model.arrangement is CM5, but" in err and "holds CM3" in err
     assert not out.exists()
 
 

@@ -65,6 +65,9 @@ class StepContext:
     precision: str = "fp32"
     #: the reference's checkpoint sidecar (training facts; ``provenance`` of imported weights)
     model_meta: dict[str, Any] = field(default_factory=dict)
+    #: where a long step (``finetune``) keeps state that a rerun of the same recipe resumes
+    #: from; it outlives a failed or killed run and goes once the artefact is published
+    resume_dir: Path | None = None
 
     def fp32_graph(self, step: str) -> Path:
         """The FP32 ONNX graph a precision step (``fp16``, ``quantize``) starts from; a recipe

@@ -17,7 +17,10 @@ class FinetuneConfig(FinetuneOptions, StepConfig):
 
 def apply(config: FinetuneConfig, ctx: StepContext) -> StepResult:
     checks = finetune(ctx, config)
-    summary = f"fine-tuned {checks['steps']} steps on {checks['frames']} {checks['split']} frames"
+    generated = checks["generated_frames"]
+    frames = f"{checks['frames'] - generated} {checks['split']}"
+    frames += f" + {generated} generated frames" if generated else " frames"
+    summary = f"fine-tuned {checks['steps']} steps on {frames}"
     summary += f" ({checks['targets']}, {checks['cpu_seconds'] / 60:.1f} CPU min)"
     if len(checks["val"]) > 1:
         first = checks["val"][0]

@@ -22,8 +22,10 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from ..checkpoint import recorded_arrangement
 from ..config_io import read_yaml, validate
 from ..errors import CmsnetError, RecipeError
+from ..models.cmsnet import arrangement
 from ..recipe import Recipe, load_recipe
 from ..steps import STEPS
 
@@ -190,10 +192,21 @@ def _grid(sweep: SweepFile, folder: Path) -> list[tuple[str, dict[str, str], str
 
 
 def _validated(name: str, path: Path, check_path: Path | None = None) -> tuple[Recipe, str]:
+    """The variant's recipe as the loader reads it, and its checkpoint's recorded arrangement
+    against ``model.arrangement`` (a run would find that out only in its Ray task)."""
     try:
-        return load_recipe(check_path or path)
+        recipe, sha = load_recipe(check_path or path)
     except CmsnetError as exc:
         raise RecipeError(f"variant {name}: {exc.message}") from None
+    model = recipe.model
+    if model.checkpoint is not None and model.arrangement is not None:
+        held = recorded_arrangement(model.checkpoint)
+        if held is not None and held != arrangement(model.arrangement).name:
+            raise RecipeError(
+                f"variant {name}: model.arrangement is {model.arrangement}, but "
+                f"{model.checkpoint} holds {held}"
+            )
+    return recipe, sha
 
 
 def sweep_folder(out: Path, name: str) -> Path:

@@ -27,7 +27,15 @@ import ray
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from ..errors import CmsnetError
-from ..pipeline import Built, Predictors, build, load_model, publish, time_and_write
+from ..pipeline import (
+    Built,
+    Predictors,
+    build,
+    load_model,
+    publish,
+    resume_folder,
+    time_and_write,
+)
 from ..progress import progress_bar
 from ..recipe import load_recipe
 from .exports import build_export, cached, prefix_key, restorer
@@ -81,7 +89,7 @@ def export_task(recipe_path: str, folder: str, built_for: str, log_path: str) ->
 
 @ray.remote(max_calls=1, num_returns=2)
 def build_task(
-    recipe_path: str, staging: str, export: str, log_path: str
+    recipe_path: str, staging: str, export: str, final: str, log_path: str
 ) -> tuple[dict[str, Any], Built | None]:
     os.environ["CMSNET_QUIET"] = "1"
     started, log = time.time(), _file_log(log_path)
@@ -90,7 +98,8 @@ def build_task(
     workdir.mkdir(parents=True)
     try:
         recipe, sha = load_recipe(recipe_path)
-        built, _ = build(recipe, sha, workdir, log, restorer(Path(export), log))
+        resume = resume_folder(Path(final))
+        built, _ = build(recipe, sha, workdir, log, restorer(Path(export), log), resume)
         return {"ok": True, "phase": _phase("build", started)}, built
     except Exception as exc:
         shutil.rmtree(workdir, ignore_errors=True)
@@ -109,6 +118,7 @@ def time_task(built: Built, final: str, log_path: str) -> dict[str, Any]:
         time_and_write(built, predictors, log)
         phase = _phase("timing", started)
         publish(built.workdir, Path(final))
+        shutil.rmtree(resume_folder(Path(final)), ignore_errors=True)
         return {"ok": True, "phase": phase}
     except Exception as exc:
         return {"ok": False, "error": _error(exc, final, log), "phase": _phase("timing", started)}
@@ -214,6 +224,7 @@ class SweepRun:
                     str(v.path),
                     str(self.staging / v.name),
                     str(self.cache / "exports" / entry["key"]),
+                    str(self.out / v.name),
                     self._log_path(v.name),
                 )
                 meta, built = cast(list[Any], refs)  # num_returns=2: a list of two refs
