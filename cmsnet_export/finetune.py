@@ -19,6 +19,7 @@ import hashlib
 import math
 import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, cast
 
@@ -26,6 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+from torch.optim.swa_utils import update_bn
 
 from .data.kamino import load_frames, normalise_batch
 from .data.sample import builtin_sample
@@ -82,6 +84,9 @@ class FinetuneOptions(BaseModel):
     keep_best: bool = Field(False, description="keep the epoch with the lowest val KL")
     crop: tuple[int, int] | None = Field(
         (241, 385), description="training crop (h, w); null: whole frames"
+    )
+    recalibrate_bn: int = Field(
+        0, ge=0, description="batches of train crops that re-estimate BN statistics first (0: off)"
     )
 
     @model_validator(mode="after")
@@ -191,6 +196,8 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
         optimizer.load_state_dict(state["optimizer"])
         ctx.log(f"fine-tune: resumed at step {state['step']} of {total} ({resume.path})")
     else:
+        if config.recalibrate_bn:
+            recalibrate_batchnorm(model, images, augment, config, ctx.seed)
         history = (
             [{"epoch": 0, **agreement_with_teacher(model, teacher, val_images)}]
             if val_images is not None
@@ -270,6 +277,35 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
             else len(state["epoch_seconds"])
         ),
     }
+
+
+def recalibrate_batchnorm(
+    model: CMSNet,
+    images: np.ndarray,
+    augment: AugmentConfig,
+    config: FinetuneOptions,
+    seed: int,
+) -> None:
+    """Re-estimate every BatchNorm's running statistics on augmented train crops, weights fixed.
+
+    Pruning a layer's output channels also removes inputs of the layer after it, whose
+    pre-activations then no longer have the mean and variance its BN recorded; the training below
+    keeps BN frozen, so without this it would start from (and adapt to) stale statistics. PyTorch's
+    ``update_bn`` (the SWA utility) does the re-estimation: a cumulative average over
+    ``recalibrate_bn`` batches, in train mode.
+    """
+    size = max(2, min(config.batch_size, len(images)))
+
+    def batches() -> Iterator[torch.Tensor]:
+        for i in range(config.recalibrate_bn):
+            rng = np.random.default_rng([seed, 1 << 20, i])  # apart from the training's draws
+            idx = rng.choice(len(images), size=size, replace=False)
+            yield augment_batch(
+                images[idx], np.zeros(images[idx].shape[:3], np.uint8), augment, rng
+            )[0]
+
+    update_bn(batches(), model)
+    model.eval()
 
 
 def _loss(

@@ -18,6 +18,8 @@ steps:
       temperature: 2.0
       val: {split: val, count: 8}
       keep_best: true
+      recalibrate_bn: 16   # BN statistics re-estimated after pruning, before training: measured on CM3
+                           # at ratio 0.4, val KL to the unpruned network 0.426 -> 0.244 (8 val frames)
   - fuse_bn: {}
   - export: {opset: 17, simplify: true, dynamic_batch: true}
   - fp16: {keep_io_types: true}

@@ -12,13 +12,15 @@ import pytest
 from conftest import TINY_INPUT, write_recipe
 from onnx import numpy_helper
 
+from cmsnet_export.checkpoint import save_checkpoint
 from cmsnet_export.cli import main
-from cmsnet_export.data import scan_kamino
-from cmsnet_export.finetune import agreement_with_teacher
+from cmsnet_export.data import load_frames, normalise_batch, scan_kamino
+from cmsnet_export.finetune import agreement_with_teacher, recalibrate_batchnorm
 from cmsnet_export.models import build, layer_table
 from cmsnet_export.pipeline import build_context
 from cmsnet_export.recipe import load_recipe
 from cmsnet_export.steps import STEPS
+from cmsnet_export.train import AugmentConfig
 
 PRUNED = """  - remove: {softmax: argmax, dropout: true}
   - prune: {ratio: 0.3, importance: bn_scale, protect: ['backbone.blocks.16*']}
@@ -106,6 +108,48 @@ def test_distillation_brings_the_pruned_network_closer_to_its_teacher(
     STEPS["finetune"].apply(finetune.config, ctx)
     after = agreement_with_teacher(ctx.model, ctx.reference, val_images)
     assert after["kl"] < 0.8 * before["kl"]
+
+
+def test_bn_recalibration_recentres_the_layers_pruning_shifted(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    import torch
+    from torch.optim.swa_utils import update_bn
+
+    # a network whose BN statistics are exactly those of the train frames (as a trained one's
+    # are) and whose channels all carry signal (random weights: pruning removes real mean)
+    _, images, _ = load_frames(scan_kamino(tiny_data).split("train"), TINY_INPUT)
+    x = torch.from_numpy(normalise_batch(images))
+    torch.manual_seed(0)
+    teacher = build("CM3", input_size=TINY_INPUT)
+    update_bn([x], teacher)
+    checkpoint = save_checkpoint(teacher.eval(), tmp_path / "teacher.safetensors")
+    steps = "  - prune: {ratio: 0.5}\n  - finetune: {steps: 1, lr: 1.0e-9, val: null}\n"
+    recipe = write_recipe(tmp_path / "bn.yaml", checkpoint, tiny_data, steps + "  - export: {}\n")
+    ctx = build_context(load_recipe(recipe)[0], tmp_path)
+    prune, finetune = load_recipe(recipe)[0].steps[:2]
+    STEPS["prune"].apply(prune.config, ctx)
+    # block 15's projection reads the expansion channels pruning removed: its pre-activation
+    # mean moved, and its BN still subtracts the old one
+    norm = dict(ctx.model.named_modules())["backbone.blocks.15.conv.2.1"]
+    seen = []
+    hook = norm.register_forward_hook(lambda m, i, out: seen.append(out.mean((0, 2, 3))))
+
+    def offset() -> float:
+        seen.clear()
+        with torch.no_grad():
+            ctx.model.eval().logits(x)
+        return float((seen[0] - norm.bias.detach()).abs().mean())
+
+    before = offset()
+    still = {"flip": False, "scale": (1.0, 1.0), "crop": None, "brightness": 0, "contrast": 0}
+    augment = AugmentConfig.model_validate({**still, "noise": 0})
+    # one batch of every train frame: the re-estimated statistics are exactly those frames'
+    options = finetune.config.model_copy(update={"recalibrate_bn": 1, "batch_size": len(images)})
+    recalibrate_batchnorm(ctx.model, images, augment, options, seed=0)
+    after = offset()
+    hook.remove()
+    assert after < 0.3 * before
 
 
 @pytest.mark.parametrize(
