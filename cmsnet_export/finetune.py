@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch.optim.swa_utils import update_bn
 
-from .data.kamino import load_frames, normalise_batch
+from .data.kamino import Frame, load_frames, normalise_batch
 from .data.sample import builtin_sample
 from .errors import CmsnetError
 from .models.cmsnet import CMSNet
@@ -131,18 +131,19 @@ def agreement_with_teacher(model: CMSNet, teacher: CMSNet, images: np.ndarray) -
 class _Resume:
     """The fine-tune's state at its last finished epoch, in ``ctx.resume_dir``.
 
-    The file is named by a hash of the options, the seed and the exact student and teacher
-    weights the fine-tune starts from, so a rerun of the same recipe picks it up and any change
+    The file is named by a hash of the options, the seed, the frames (data root and names) and
+    the exact student and teacher weights the fine-tune starts from, so a rerun of the same recipe picks it up and any change
     upstream (another checkpoint, prune ratio, lr) starts afresh. Every step draws its batch
     from ``(seed, step)`` and the optimizer's momentum is saved with the weights, so a resumed
     run ends where an uninterrupted one would.
     """
 
-    def __init__(self, ctx: StepContext, config: FinetuneOptions) -> None:
+    def __init__(self, ctx: StepContext, config: FinetuneOptions, frames: list[Frame]) -> None:
         self.path: Path | None = None
         if ctx.resume_dir is None:
             return
-        digest = hashlib.sha256(f"{config.model_dump_json()}|{ctx.seed}".encode())
+        names = "|".join(str(f.path) for f in frames)
+        digest = hashlib.sha256(f"{config.model_dump_json()}|{ctx.seed}|{names}".encode())
         for net in (ctx.model, ctx.reference):
             for name, tensor in net.state_dict().items():
                 digest.update(name.encode())
@@ -189,7 +190,7 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
     augment = AugmentConfig.model_validate({"crop": config.crop})
     threads = torch.get_num_threads()
     torch.set_num_threads(ctx.threads)
-    resume = _Resume(ctx, config)
+    resume = _Resume(ctx, config, frames)
     state = resume.load()
     if state is not None:
         model.load_state_dict(state["model"])
