@@ -162,6 +162,10 @@ def test_timing_never_overlaps_other_work(first) -> None:
     assert len(timings) == 2 and len([p for p in phases if p["phase"] == "build"]) == 3
     for t in timings:
         assert not [p for p in phases if p is not t and _overlap(t, p)]
+    # a built variant is timed before the next build starts (two builds fit the two CPUs; the
+    # third waits), so finished variants publish as the sweep goes
+    builds = sorted(p["start"] for p in phases if p["phase"] == "build")
+    assert min(t["start"] for t in timings) < builds[-1]
 
 
 def test_a_rerun_skips_finished_variants(first, setup) -> None:

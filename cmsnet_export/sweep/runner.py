@@ -164,6 +164,13 @@ def node_cpus() -> dict[str, float]:
     return {n["NodeID"]: n["Resources"].get("CPU", 1.0) for n in ray.nodes() if n["Alive"]}
 
 
+def default_parallel(plan: SweepPlan, cpus: dict[str, float]) -> int:
+    """As many builds as the cluster's CPUs run at once: one more would only queue inside Ray,
+    ahead of the timings the driver holds builds back for."""
+    threads = max(v.recipe.report.latency.threads for v in plan.variants)
+    return max(1, int(sum(cpus.values()) // threads))
+
+
 class SweepRun:
     """The driver: which task to start next, and what each finished task means."""
 
@@ -171,14 +178,14 @@ class SweepRun:
         self.plan, self.out, self.log = plan, out, log
         self.logs = sweep_folder(out, plan.name) / "logs"
         self.cache = out / ".sweep"
-        self.max_parallel = max_parallel or len(plan.variants) + 1
+        self.cpus = node_cpus()
+        self.max_parallel = max_parallel or default_parallel(plan, self.cpus)
         self.outcomes = {v.name: Outcome(v.name) for v in plan.variants}
         self.exports: dict[str, dict[str, Any]] = {}
         self.waiting: deque[Variant] = deque()
         self.timing: dict[str, deque[tuple[Variant, Any]]] = {}
         self.timing_busy: set[str] = set()
         self.in_flight: dict[Any, tuple[str, Any]] = {}
-        self.cpus = node_cpus()
         self.staging = self.cache / "staging" / str(os.getpid())
         for stale in (self.cache / "staging").glob("*"):  # left by a killed sweep
             if stale.name.isdigit() and not Path(f"/proc/{stale.name}").exists():
@@ -188,7 +195,7 @@ class SweepRun:
         return str(self.logs / f"{name}.log")
 
     def plan_exports(self, todo: list[Variant]) -> None:
-        """Group the variants by the FP32 export they need; start each missing export once."""
+        """Group the variants by the FP32 export they need (each missing one is built once)."""
         for v in todo:
             key = prefix_key(v.recipe)
             self.outcomes[v.name].export = key
@@ -196,28 +203,37 @@ class SweepRun:
             entry["used_by"].append(v.name)
             if entry["status"] is None:
                 record = cached(self.cache / "exports" / key)
-                entry.update(status="cached" if record else "building", record=record)
-                if not record:
-                    ref = export_task.options(num_cpus=v.recipe.report.latency.threads).remote(
-                        str(v.path),
-                        str(self.cache / "exports" / key),
-                        v.name,
-                        self._log_path(v.name),
-                    )
-                    self.in_flight[ref] = ("export", key)
+                entry.update(status="cached" if record else "missing", record=record)
             self.waiting.append(v)
+
+    def _start_export(self, v: Variant, entry: dict[str, Any]) -> None:
+        ref = export_task.options(num_cpus=v.recipe.report.latency.threads).remote(
+            str(v.path), str(self.cache / "exports" / entry["key"]), v.name, self._log_path(v.name)
+        )
+        self.in_flight[ref] = ("export", entry["key"])
+        entry["status"] = "building"
 
     def _builds_running(self) -> int:
         return sum(kind in ("export", "build") for kind, _ in self.in_flight.values())
 
     def submit(self) -> None:
-        """Start builds whose export is ready (up to --max-parallel), and one timing per node."""
+        """Start exports and builds (up to --max-parallel), and one timing per node.
+
+        Nothing new is built while a built variant waits for its timing: Ray would hand the
+        freed CPUs to the next build first, every timing would wait for the last build, and a
+        sweep stopped before the end would have published nothing.
+        """
+        hold = any(self.timing.values())
         for _ in range(len(self.waiting)):
             v = self.waiting.popleft()
             entry = self.exports[self.outcomes[v.name].export or ""]
+            busy = hold or self._builds_running() >= self.max_parallel
             if entry["status"] == "failed":
                 self._fail(v.name, f"its FP32 export failed: {entry['error']}")
-            elif entry["status"] == "building" or self._builds_running() >= self.max_parallel:
+            elif entry["status"] == "missing" and not busy:
+                self._start_export(v, entry)
+                self.waiting.append(v)
+            elif entry["status"] in ("missing", "building") or busy:
                 self.waiting.append(v)
             else:
                 refs = build_task.options(num_cpus=v.recipe.report.latency.threads).remote(
