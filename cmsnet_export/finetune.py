@@ -214,6 +214,7 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
             "best": copy.deepcopy(model.state_dict()) if config.keep_best else None,
         }
     resumed_from = state["step"]
+    diverged: int | None = None
     wall, cpu = time.perf_counter(), time.process_time()
     epoch_start = wall
     loss = torch.zeros(())
@@ -228,6 +229,9 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
                 for group in optimizer.param_groups:
                     group["lr"] = config.lr * (1 - step / total) ** 0.9
                 loss = _loss(config, model, teacher, x, y)
+                if not torch.isfinite(loss):  # every later step would be NaN too: stop here
+                    diverged = step + 1
+                    break
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
@@ -256,6 +260,12 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
     finally:
         torch.set_num_threads(threads)
         model.eval()
+    if diverged is not None:
+        what = f"fine-tune diverged at step {diverged} of {total} (loss {loss.item()})"
+        if state["best"] is None:
+            raise CmsnetError(f"{what}; lower finetune.lr (now {config.lr}) or use keep_best")
+        ctx.log(f"warning: {what}; keeping the epoch closest to the teacher")
+        ctx.notes.append(f"{what}: the epoch closest to the teacher on val was kept")
     if state["best"] is not None:
         model.load_state_dict(state["best"])
     history = state["history"]
@@ -265,6 +275,7 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
         "split": config.frames.split,
         "steps": total,
         "resumed_from_step": resumed_from,
+        "diverged_at_step": diverged,
         "targets": config.targets,
         "final_loss": float(loss.detach()),
         "epoch_seconds": state["epoch_seconds"],

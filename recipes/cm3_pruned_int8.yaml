@@ -14,7 +14,7 @@ steps:
   - prune: {ratio: 0.4, importance: l1, round_to: 8}
   - finetune:
       epochs: 12
-      lr: 0.01
+      lr: 0.001           # 0.01 diverged (NaN at step 7 after recalibrate_bn; 0.003: loss 3.0 at step 30, 0.001: 0.88)
       targets: distill
       temperature: 2.0
       frames: {split: train}
