@@ -276,3 +276,18 @@ def test_an_interrupted_finetune_resumes_where_it_stopped(
         assert a["kl"] == pytest.approx(b["kl"], rel=1e-4, abs=1e-7)
     assert again["final_loss"] == pytest.approx(tuned["final_loss"], rel=1e-4)
     assert len(again["epoch_seconds"]) == 3 and not (out / ".killed.resume").exists()
+
+
+def test_a_diverging_finetune_stops_with_one_clear_error(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    from cmsnet_export.progress import console
+
+    steps = PRUNED.replace("{steps: 2, batch_size: 2,", "{steps: 50, lr: 1.0e+12, batch_size: 2,")
+    recipe = write_recipe(tmp_path / "nan.yaml", tiny_checkpoint, tiny_data, steps)
+    with console.capture() as captured, pytest.raises(SystemExit) as stopped:
+        main([str(recipe), "--out", str(tmp_path / "out")])
+    err = captured.get()
+    assert stopped.value.code == 2 and f"{recipe}: fine-tune diverged at step " in err
+    assert "of 50 (loss nan); lower finetune.lr (now 1000000000000.0)" in err
+    assert "Traceback" not in err and not (tmp_path / "out" / "nan").exists()
