@@ -2,8 +2,8 @@
 # calibration and the same accuracy budget, fitted on val), plus the pruned CM3 variants run as
 # their own recipes are written. The checkpoints are artifacts/checkpoints/cm*.safetensors
 # (recipes/training/ says how each was trained). Timing: 100 batch-1 runs per variant and per
-# PyTorch reference instead of the recipes' 500 + batch 4, so the 18 zoo variants take about an
-# hour on a 2-core CPU; the README's zoo table is this file's run.
+# PyTorch reference instead of the recipes' 500 + batch 4: all 20 variants took 51 min on this
+# 2-core CPU (local Ray); the README's zoo table is this file's run.
 #   cmsnet-export sweep sweeps/zoo.yaml --min-fps 20 --max-miou-drop 0.3
 name: zoo
 base: ../recipes/cm3_fp32.yaml
