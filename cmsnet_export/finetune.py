@@ -132,8 +132,9 @@ class _Resume:
     """The fine-tune's state at its last finished epoch, in ``ctx.resume_dir``.
 
     The file is named by a hash of the options, the seed, the frames (data root and names) and
-    the exact student and teacher weights the fine-tune starts from, so a rerun of the same recipe picks it up and any change
-    upstream (another checkpoint, prune ratio, lr) starts afresh. Every step draws its batch
+    the exact student and teacher weights the fine-tune starts from, so a rerun of the same
+    recipe picks it up and any change upstream (another checkpoint, prune ratio, lr) starts
+    afresh. Every step draws its batch
     from ``(seed, step)`` and the optimizer's momentum is saved with the weights, so a resumed
     run ends where an uninterrupted one would.
     """

@@ -152,8 +152,14 @@ def _pause_for_tests() -> None:
 
 
 def _publish(tmp: Path, final: Path) -> None:
-    """Put the finished ``tmp`` at ``final`` so that ``final`` is, at every instant, either the
-    previous artefact or the new one, whatever kills the run.
+    """Put the finished ``tmp`` at ``final``; the state a rerun would have resumed from goes."""
+    _swap_into_place(tmp, final)
+    shutil.rmtree(resume_folder(final), ignore_errors=True)
+
+
+def _swap_into_place(tmp: Path, final: Path) -> None:
+    """Put ``tmp`` at ``final`` so that ``final`` is, at every instant, either the previous
+    artefact or the new one, whatever kills the run.
 
     An existing artefact is swapped with ``tmp`` in one atomic exchange (``tmp`` then holds the
     old one, removed here or, after a SIGKILL, by the next run). It keeps ``final`` a plain
@@ -236,7 +242,6 @@ def run_recipe(
         try:
             _run(recipe, recipe_sha, tmp, log, resume_folder(final))
             _publish(tmp, final)
-            shutil.rmtree(resume_folder(final), ignore_errors=True)
         except CmsnetError as exc:
             if exc.path is not None:
                 raise

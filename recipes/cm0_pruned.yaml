@@ -14,7 +14,7 @@ steps:
   - prune: {ratio: 0.4, importance: l1, round_to: 8}
   - finetune:
       epochs: 6
-      lr: 0.001           # 0.01 diverged (NaN at step 7 after recalibrate_bn; 0.003: loss 3.0 at step 30, 0.001: 0.88)
+      lr: 0.001           # 30-step trials on pruned CM3 after recalibrate_bn: 0.01 NaN at step 7, 0.003 loss 3.0, 0.001 loss 0.88
       targets: distill
       temperature: 2.0
       val: {split: val, count: 8}

@@ -118,7 +118,6 @@ def time_task(built: Built, final: str, log_path: str) -> dict[str, Any]:
         time_and_write(built, predictors, log)
         phase = _phase("timing", started)
         publish(built.workdir, Path(final))
-        shutil.rmtree(resume_folder(Path(final)), ignore_errors=True)
         return {"ok": True, "phase": phase}
     except Exception as exc:
         return {"ok": False, "error": _error(exc, final, log), "phase": _phase("timing", started)}
@@ -219,9 +218,10 @@ class SweepRun:
     def submit(self) -> None:
         """Start exports and builds (up to --max-parallel), and one timing per node.
 
-        Nothing new is built while a built variant waits for its timing: Ray would hand the
-        freed CPUs to the next build first, every timing would wait for the last build, and a
-        sweep stopped before the end would have published nothing.
+        Nothing new is built while a built variant waits for its timing: Ray hands freed CPUs
+        to queued builds first (in the zoo run the first variant built waited 26 minutes for
+        its timing), so a sweep stopped early would have published almost nothing. On a
+        cluster this holds builds on every node back, not only on the waiting variant's.
         """
         hold = any(self.timing.values())
         for _ in range(len(self.waiting)):
