@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from cmsnet_export.log_setup import quiet_onnxruntime
+from cmsnet_export.metrics import miou_drop_pp
 from cmsnet_export.onnx_graph import conv_macs
 from cmsnet_export.scoring import Evaluation
 from cmsnet_export.steps import STEPS
@@ -88,15 +89,15 @@ def _print_table(
     rows: dict[str, dict[str, Any]],
     results: dict[str, Evaluation],
     timed: dict[str, dict[str, Any]],
-) -> list[tuple[str, float, float]]:
-    """The Markdown table; returns (name, mean ms, mIoU %) per variant for the plot."""
+) -> list[tuple[str, float, float, float]]:
+    """The Markdown table; returns (name, mean ms, mIoU %, agreement %) per variant for the plot."""
     ref = results["reference"].overall
     full_macs = conv_macs(variants["unpruned"])
     print(
-        "| ratio | importance | distill | conv GMAC | MACs % | mIoU % | drop pp | pixel agreement % "
-        "| mean ms | speedup vs PyTorch | fine-tune min |"
+        "| ratio | importance | distill | conv GMAC | MACs % | mIoU % | drop pp | headline drop pp "
+        "| worst condition pp | pixel agreement % | mean ms | speedup vs PyTorch | fine-tune min |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     points = []
     for name, path in variants.items():
         s, row, macs = results[name].overall, rows[name], conv_macs(path)
@@ -106,29 +107,49 @@ def _print_table(
         print(
             f"| {row['ratio']:g} | {row['importance']} | {distilled} | {macs / 1e9:.2f} | "
             f"{100 * macs / full_macs:.1f} | {100 * (s.miou or 0):.2f} | "
-            f"{100 * ((ref.miou or 0) - (s.miou or 0)):.2f} | "
+            f"{miou_drop_pp(ref.miou, s.miou) or 0:.2f} | "
+            f"{miou_drop_pp(ref.miou_headline, s.miou_headline) or 0:.2f} | "
+            f"{_worst_condition(results['reference'], results[name])} | "
             f"{100 * (results[name].agreement or 0):.2f} | {ms:.1f} | "
             f"{timed['reference']['mean_ms'] / ms:.2f} | {minutes} |"
         )
-        points.append((name, ms, 100 * (s.miou or 0)))
+        points.append((name, ms, 100 * (s.miou or 0), 100 * (results[name].agreement or 0)))
     return points
 
 
-def _plot(points: list[tuple[str, float, float]], path: Path) -> None:
+def _worst_condition(reference: Evaluation, candidate: Evaluation) -> str:
+    """The condition whose mIoU fell most, and by how much: a mean over conditions hides a
+    network that lost the night frames."""
+    drops = {
+        c: miou_drop_pp(s.miou, candidate.per_condition[c].miou) or 0.0
+        for c, s in reference.per_condition.items()
+        if c in candidate.per_condition
+    }
+    if not drops:
+        return "–"
+    worst = max(drops, key=lambda c: drops[c])
+    return f"{worst} {drops[worst]:.2f}"
+
+
+def _plot(points: list[tuple[str, float, float, float]], path: Path) -> None:
+    """Two panels against latency: mIoU, and pixel agreement with the unpruned network (the
+    measure a class the reference predicts by mistake cannot flatter)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for name, ms, miou in points:
-        marker = "*" if name == "unpruned" else ("o" if "distill" in name else "x")
-        ax.scatter(ms, miou, marker=marker, s=60)
-        ax.annotate(name, (ms, miou), fontsize=7, xytext=(3, 3), textcoords="offset points")
-    ax.set_xlabel("ONNX Runtime FP32 latency, batch 1 (ms)")
-    ax.set_ylabel("eval mIoU (%)")
-    ax.set_title("pruning: accuracy against latency (o: distilled, x: not)")
-    ax.grid(alpha=0.3)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    for ax, k, label in ((axes[0], 2, "eval mIoU (%)"), (axes[1], 3, "pixel agreement (%)")):
+        for point in points:
+            name, ms = point[0], point[1]
+            marker = "*" if name == "unpruned" else ("o" if "distill" in name else "x")
+            ax.scatter(ms, point[k], marker=marker, s=60)
+            ax.annotate(name, (ms, point[k]), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        ax.set_xlabel("ONNX Runtime FP32 latency, batch 1 (ms)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    fig.suptitle("pruning: accuracy against latency (o: distilled, x: not, *: unpruned)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
