@@ -20,7 +20,7 @@ from typing import Any
 from cmsnet_export.log_setup import quiet_onnxruntime
 from cmsnet_export.metrics import miou_drop_pp
 from cmsnet_export.onnx_graph import conv_macs
-from cmsnet_export.scoring import Evaluation
+from cmsnet_export.scoring import Evaluation, worst_condition
 from cmsnet_export.steps import STEPS
 from cmsnet_export.variants import RecipeVariants
 
@@ -35,10 +35,14 @@ def main() -> None:
     parser.add_argument("--importance", default="l1,bn_scale,taylor")
     parser.add_argument("--iterations", type=int, default=100)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--plot", type=Path, default=None, help="PNG of mIoU against latency")
+    parser.add_argument("--plot", type=Path, default=None, help="PNG: mIoU and pixel agreement against latency")
     args = parser.parse_args()
     quiet_onnxruntime()
-    v = RecipeVariants.load(args.recipe, args.data, "cmsnet-prune-bench-")
+    with RecipeVariants.opened(args.recipe, args.data, "cmsnet-prune-bench-") as v:
+        _run(v, args, parser)
+
+
+def _run(v: RecipeVariants, args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
     missing = {"remove", "prune", "finetune", "fuse_bn", "export"} - set(v.steps)
     if missing:
         parser.error(f"{args.recipe} has no {', '.join(sorted(missing))} step")
@@ -102,6 +106,7 @@ def _print_table(
     for name, path in variants.items():
         s, row, macs = results[name].overall, rows[name], conv_macs(path)
         ms = timed[name]["mean_ms"]
+        condition, condition_drop = worst_condition(results["reference"], results[name])
         distilled = {True: "yes", False: "no"}.get(row["distill"], "–")
         minutes = f"{row['minutes']:.1f}" if "minutes" in row else "–"
         print(
@@ -109,26 +114,12 @@ def _print_table(
             f"{100 * macs / full_macs:.1f} | {100 * (s.miou or 0):.2f} | "
             f"{miou_drop_pp(ref.miou, s.miou) or 0:.2f} | "
             f"{miou_drop_pp(ref.miou_headline, s.miou_headline) or 0:.2f} | "
-            f"{_worst_condition(results['reference'], results[name])} | "
+            f"{condition} {condition_drop:.2f} | "
             f"{100 * (results[name].agreement or 0):.2f} | {ms:.1f} | "
             f"{timed['reference']['mean_ms'] / ms:.2f} | {minutes} |"
         )
         points.append((name, ms, 100 * (s.miou or 0), 100 * (results[name].agreement or 0)))
     return points
-
-
-def _worst_condition(reference: Evaluation, candidate: Evaluation) -> str:
-    """The condition whose mIoU fell most, and by how much: a mean over conditions hides a
-    network that lost the night frames."""
-    drops = {
-        c: miou_drop_pp(s.miou, candidate.per_condition[c].miou) or 0.0
-        for c, s in reference.per_condition.items()
-        if c in candidate.per_condition
-    }
-    if not drops:
-        return "–"
-    worst = max(drops, key=lambda c: drops[c])
-    return f"{worst} {drops[worst]:.2f}"
 
 
 def _plot(points: list[tuple[str, float, float, float]], path: Path) -> None:

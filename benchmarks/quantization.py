@@ -24,7 +24,7 @@ from onnxruntime.quantization import QuantFormat, quantize_static
 from cmsnet_export.errors import RecipeError
 from cmsnet_export.log_setup import quiet_onnxruntime
 from cmsnet_export.quantization import FrameReader, select_calibration_frames
-from cmsnet_export.scoring import Evaluation
+from cmsnet_export.scoring import Evaluation, worst_condition
 from cmsnet_export.steps import STEPS
 from cmsnet_export.steps.quantize import QuantizeConfig
 from cmsnet_export.variants import RecipeVariants
@@ -40,7 +40,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     quiet_onnxruntime()
-    v = RecipeVariants.load(args.recipe, args.data, "cmsnet-bench-")
+    with RecipeVariants.opened(args.recipe, args.data, "cmsnet-bench-") as v:
+        _run(v, args)
+
+
+def _run(v: RecipeVariants, args: argparse.Namespace) -> None:
     base, steps, work = v.base, v.steps, v.work
     quant_cfg = steps["quantize"]
     assert isinstance(quant_cfg, QuantizeConfig)
@@ -105,21 +109,15 @@ def _print_table(
     """The Markdown table: accuracy against the PyTorch reference, and interleaved latency."""
     ref = results["reference"].overall
     print(
-        "| variant | mIoU % | drop pp | headline drop pp | worst condition drop pp | pixel agreement % | mean ms | speedup vs PyTorch |"
+        "| variant | mIoU % | drop pp | headline drop pp | worst condition pp | pixel agreement % | mean ms | speedup vs PyTorch |"
     )
     print("|---|---|---|---|---|---|---|---|")
     for name, ev in results.items():
         s = ev.overall
-        worst = max(
-            (
-                100 * ((ref_c.miou or 0) - (ev.per_condition[tag].miou or 0))
-                for tag, ref_c in results["reference"].per_condition.items()
-            ),
-            default=0.0,
-        )
+        condition, worst = worst_condition(results["reference"], ev)
         print(
             f"| {name} | {100 * (s.miou or 0):.2f} | {100 * ((ref.miou or 0) - (s.miou or 0)):.2f} | "
-            f"{100 * ((ref.miou_headline or 0) - (s.miou_headline or 0)):.2f} | {worst:.2f} | "
+            f"{100 * ((ref.miou_headline or 0) - (s.miou_headline or 0)):.2f} | {condition} {worst:.2f} | "
             f"{100 * (ev.agreement or 0):.2f} | {timed[name]['mean_ms']:.1f} | "
             f"{timed['reference']['mean_ms'] / timed[name]['mean_ms']:.2f} |"
         )

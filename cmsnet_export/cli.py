@@ -89,14 +89,15 @@ def sweep(
     max_parallel: Annotated[int | None, typer.Option("--max-parallel", min=1)] = None,
     min_fps: Annotated[float | None, typer.Option("--min-fps")] = None,
     max_miou_drop: Annotated[float | None, typer.Option("--max-miou-drop")] = None,
+    max_condition_drop: Annotated[float | None, typer.Option("--max-condition-drop")] = None,
     allow_mixed: Annotated[bool, typer.Option("--allow-mixed")] = False,
 ) -> None:
     """Every variant of a sweep on Ray (local by default); one compare table, Pareto plot, pick."""
+    from .report.compare import Constraints
     from .sweep import run_sweep, summary_lines
 
-    result = run_sweep(
-        sweep_file, out, address, max_parallel, min_fps, max_miou_drop, allow_mixed, say
-    )
+    constraints = Constraints(min_fps, max_miou_drop, max_condition_drop)
+    result = run_sweep(sweep_file, out, address, max_parallel, constraints, allow_mixed, say)
     for line in summary_lines(result):
         say(line)
     if result["counts"]["failed"]:
@@ -211,6 +212,12 @@ def compare(
     max_miou_drop: Annotated[
         float | None, typer.Option("--max-miou-drop", help="at most this mIoU drop (pp)")
     ] = None,
+    max_condition_drop: Annotated[
+        float | None,
+        typer.Option(
+            "--max-condition-drop", help="at most this mIoU drop (pp) in the worst condition"
+        ),
+    ] = None,
     sort: Annotated[
         str, typer.Option(help="fps | miou | drop | size | macs | params | speedup")
     ] = "fps",
@@ -224,11 +231,13 @@ def compare(
     ] = False,
 ) -> None:
     """One table of every artefact, the Pareto front, and the best variant under constraints."""
+    from .report.compare import Constraints
     from .report.compare import compare as compare_reports
     from .report.html import render_compare_html
     from .report.markdown import render_compare_markdown
 
-    result = compare_reports(reports, min_fps, max_miou_drop, sort, allow_mixed)
+    constraints = Constraints(min_fps, max_miou_drop, max_condition_drop)
+    result = compare_reports(reports, constraints, sort, allow_mixed)
     if md is not None:
         md.write_text(render_compare_markdown(result), encoding="utf-8")
     if html is not None:

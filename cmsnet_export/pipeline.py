@@ -42,7 +42,7 @@ from .recipe import ModelRef, Recipe, load_recipe, recipe_as_dict
 from .report.html import write_html
 from .report.markdown import write_markdown
 from .runtimes import OrtPredictor, TorchPredictor
-from .scoring import evaluate
+from .scoring import condition_drops, evaluate
 from .steps import STEPS, StepContext
 
 Log = Callable[[str], None]
@@ -449,10 +449,7 @@ def measure_accuracy(
         "artifact": art.to_dict(),
         "miou_drop_pp": miou_drop_pp(ref.overall.miou, art.overall.miou),
         "miou_headline_drop_pp": miou_drop_pp(ref.overall.miou_headline, art.overall.miou_headline),
-        "per_condition_drop_pp": {
-            tag: miou_drop_pp(ref.per_condition[tag].miou, art.per_condition[tag].miou)
-            for tag in ref.per_condition
-        },
+        "per_condition_drop_pp": condition_drops(ref, art),
         "pixel_agreement": art.agreement,
     }
     report["verification"] = verification_record(

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from .data.kamino import Frame
-from .metrics import HEADLINE_CLASSES, ConfusionMatrix, Scores, scores
+from .metrics import HEADLINE_CLASSES, ConfusionMatrix, Scores, miou_drop_pp, scores
 from .progress import progress_bar
 from .runtimes import Predictor
 
@@ -95,3 +95,20 @@ def evaluate(
         )
         for n in names
     }
+
+
+def condition_drops(reference: Evaluation, candidate: Evaluation) -> dict[str, float | None]:
+    """mIoU drop (pp) in each of the reference's conditions (``None`` where either has no mIoU):
+    a mean over all frames hides a variant that lost the night or the dust."""
+    return {
+        tag: miou_drop_pp(ref.miou, candidate.per_condition[tag].miou)
+        if tag in candidate.per_condition
+        else None
+        for tag, ref in reference.per_condition.items()
+    }
+
+
+def worst_condition(reference: Evaluation, candidate: Evaluation) -> tuple[str, float]:
+    """The condition whose mIoU fell most and by how much; ``("none", 0.0)`` without any."""
+    drops = [(t, d) for t, d in condition_drops(reference, candidate).items() if d is not None]
+    return max(drops, key=lambda d: d[1], default=("none", 0.0))

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import copy
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,16 +44,19 @@ class RecipeVariants:
     labels: np.ndarray
 
     @classmethod
-    def load(cls, path: Path, data: Path | None, prefix: str) -> RecipeVariants:
-        """``path``'s recipe (``data`` in place of its Kamino root) in a new scratch folder."""
+    @contextmanager
+    def opened(cls, path: Path, data: Path | None, prefix: str) -> Iterator[RecipeVariants]:
+        """``path``'s recipe (``data`` in place of its Kamino root) in a scratch folder that goes
+        when the block ends: a benchmark's exports and fine-tunes are gigabytes nobody reads."""
         recipe, _ = load_recipe(path)
         if data is not None:
             recipe.data.root = data.resolve()
-        work = Path(tempfile.mkdtemp(prefix=prefix))
-        base = build_context(recipe, work)
-        frames, images, labels = base.load(base.eval_frames)
-        steps = {s.name: s.config for s in recipe.steps}
-        return cls(recipe, steps, base, work, frames, images, labels)
+        with tempfile.TemporaryDirectory(prefix=prefix) as scratch:
+            work = Path(scratch)
+            base = build_context(recipe, work)
+            frames, images, labels = base.load(base.eval_frames)
+            steps = {s.name: s.config for s in recipe.steps}
+            yield cls(recipe, steps, base, work, frames, images, labels)
 
     def fork(
         self, source: StepContext, name: str | None = None, model: CMSNet | None = None

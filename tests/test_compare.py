@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from cmsnet_export.cli import main
 from cmsnet_export.errors import CmsnetError
 from cmsnet_export.latency import stats
-from cmsnet_export.report.compare import compare, mark_pareto
+from cmsnet_export.report.compare import Constraints, compare, mark_pareto
 
 RUNTIME = "onnxruntime 1.32.0 CPUExecutionProvider"
 
@@ -136,15 +136,46 @@ def test_picks_best_under_constraints_and_says_why_others_lost(
     assert "dominated: dominated by balanced" in err
 
 
+def test_worst_condition_bound_refuses_a_variant_the_mean_flatters(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # "pruned" is better than its reference on the mean (a negative drop, as a class the reference
+    # predicted by mistake can make it) but lost the dusty frames; the mean bound alone takes it
+    paths = write(
+        tmp_path,
+        fake_report("pruned", fps=40, drop_pp=-1.7, conditions={"day": -2.0, "dusty": 4.83}),
+        fake_report("int8", fps=30, drop_pp=0.1, conditions={"day": 0.1, "dusty": 0.4}),
+    )
+    mean_only = run_json([*paths, "--max-miou-drop", "0.3"], capsys)
+    assert mean_only["decision"]["best"] == "pruned"
+    both = run_json([*paths, "--max-miou-drop", "0.3", "--max-condition-drop", "1.5"], capsys)
+    decision = both["decision"]
+    assert decision["best"] == "int8"
+    assert decision["constraints"] == {
+        "min_fps": None,
+        "max_miou_drop": 0.3,
+        "max_condition_drop": 1.5,
+    }
+    assert decision["lost"]["pruned"] == (
+        "fails --max-condition-drop 1.5: drops 4.83 pp in dusty (3.33 pp over)"
+    )
+    nothing = compare(paths, Constraints(min_fps=35, max_condition_drop=1.5))["decision"]
+    assert nothing["best"] is None
+    assert nothing["closest"]["text"] == (
+        "Closest to being met: --min-fps, by int8, which meets --max-condition-drop but reaches "
+        "only 30.0 FPS (5.0 FPS short); relaxing --min-fps to 30 would admit it."
+    )
+
+
 def test_sort_key_changes_the_choice(tmp_path: Path) -> None:
     paths = write(
         tmp_path,
         fake_report("fast", fps=100, drop_pp=0.9),
         fake_report("accurate", fps=50, drop_pp=0.1),
     )
-    assert compare(paths, max_miou_drop=1.0, sort="miou")["decision"]["best"] == "accurate"
-    assert compare(paths, max_miou_drop=1.0, sort="drop")["decision"]["best"] == "accurate"
-    assert compare(paths, max_miou_drop=1.0)["decision"]["best"] == "fast"
+    assert compare(paths, Constraints(max_miou_drop=1.0), sort="miou")["decision"]["best"] == "accurate"
+    assert compare(paths, Constraints(max_miou_drop=1.0), sort="drop")["decision"]["best"] == "accurate"
+    assert compare(paths, Constraints(max_miou_drop=1.0))["decision"]["best"] == "fast"
     with pytest.raises(CmsnetError, match="unknown sort key 'speed'"):
         compare(paths, sort="speed")
 
@@ -155,7 +186,7 @@ def test_ties_are_broken_deterministically_and_said(tmp_path: Path) -> None:
         fake_report("b_less_accurate", fps=80.04, drop_pp=0.9),
         fake_report("a_more_accurate", fps=80.01, drop_pp=0.4),
     )
-    decision = compare(paths, min_fps=50)["decision"]
+    decision = compare(paths, Constraints(min_fps=50))["decision"]
     assert decision["best"] == "a_more_accurate"  # equal at the 0.1 FPS shown: mIoU decides
     assert decision["tie"] == (
         "a_more_accurate ties b_less_accurate on FPS at batch 1 (80.0); chosen by higher "
@@ -235,7 +266,7 @@ def test_bench_json_matched_by_sha256_replaces_latency(tmp_path: Path) -> None:
         fake_bench(tmp_path, "fp16", "sha-fp16", fps=15.0),
         fake_bench(tmp_path, "stray", "sha-of-nothing", fps=999.0),
     ]
-    result = compare([*paths, *benches], min_fps=30)
+    result = compare([*paths, *benches], Constraints(min_fps=30))
     rows = {r["name"]: r for r in result["rows"]}
     assert rows["int8"]["fps_1"] == pytest.approx(45.0, rel=1e-3)
     assert rows["int8"]["measured_on"] == "Cortex-A78AE (aarch64, orin)"
@@ -315,7 +346,7 @@ def test_closest_variant_may_fail_both_constraints(tmp_path: Path) -> None:
         fake_report("near", fps=29, drop_pp=1.2),
         fake_report("far", fps=10, drop_pp=0.1),
     )
-    decision = compare(paths, min_fps=30, max_miou_drop=1.0)["decision"]
+    decision = compare(paths, Constraints(min_fps=30, max_miou_drop=1.0))["decision"]
     assert decision["closest"]["name"] == "near"
     assert decision["closest"]["constraints"] == ["min_fps", "max_miou_drop"]
     assert decision["closest"]["text"] == (

@@ -20,7 +20,7 @@ from ..data.kamino import Frame, spread
 from ..errors import RecipeError
 from ..metrics import Scores, miou_drop_pp
 from ..runtimes import OrtPredictor
-from ..scoring import Evaluation, evaluate
+from ..scoring import Evaluation, condition_drops, evaluate, worst_condition
 from .notes import rounded, rounded_rows
 from .quantizer import QdqQuantizer
 
@@ -111,20 +111,6 @@ def _agreement(reference: Evaluation, candidate: Evaluation) -> float:
     return same / max(1, sum(p.size for p in reference.predictions))
 
 
-def _condition_drops(reference: Evaluation, candidate: Evaluation) -> list[tuple[str, float]]:
-    """mIoU drop (pp) of every condition both graphs have an mIoU for."""
-    drops = []
-    for tag, ref in reference.per_condition.items():
-        ref_miou, miou = ref.miou, candidate.per_condition[tag].miou
-        if ref_miou is not None and miou is not None:
-            drops.append((tag, 100.0 * (ref_miou - miou)))
-    return drops
-
-
-def _worst_condition(reference: Evaluation, candidate: Evaluation) -> tuple[str, float]:
-    return max(_condition_drops(reference, candidate), key=lambda d: d[1], default=("none", 0.0))
-
-
 def _drop_pp(reference: Scores, candidate: Scores) -> float:
     drop = miou_drop_pp(reference.miou, candidate.miou)
     if drop is None:
@@ -139,7 +125,7 @@ def _violations(acc: AccuracyConfig, reference: Evaluation, current: Evaluation)
     if drop > acc.max_miou_drop:
         out.append(f"mIoU drop {drop:.3f} pp > {acc.max_miou_drop} pp")
     if acc.max_condition_drop is not None:
-        tag, worst = _worst_condition(reference, current)
+        tag, worst = worst_condition(reference, current)
         if worst > acc.max_condition_drop:
             out.append(f"{tag} drop {worst:.3f} pp > {acc.max_condition_drop} pp")
     if acc.min_pixel_agreement is not None:
@@ -153,7 +139,7 @@ def _violations(acc: AccuracyConfig, reference: Evaluation, current: Evaluation)
 
 
 def _round_record(excluded: int, reference: Evaluation, current: Evaluation) -> dict[str, Any]:
-    tag, worst = _worst_condition(reference, current)
+    tag, worst = worst_condition(reference, current)
     return {
         "excluded": excluded,
         "miou_drop_pp": _drop_pp(reference.overall, current.overall),
@@ -194,10 +180,12 @@ def _split_record(split: _Split, current: Evaluation, acc: AccuracyConfig | None
         "miou_headline_int8": cur.miou_headline,
         "miou_headline_drop_pp": headline_drop,
         "per_condition_drop_pp": {
-            tag: rounded(drop) for tag, drop in _condition_drops(reference, current)
+            tag: rounded(drop)
+            for tag, drop in condition_drops(reference, current).items()
+            if drop is not None
         },
         "worst_condition": dict(
-            zip(("condition", "drop_pp"), _worst_condition(reference, current), strict=True)
+            zip(("condition", "drop_pp"), worst_condition(reference, current), strict=True)
         ),
         "pixel_agreement": _agreement(reference, current),
         "holds": None if acc is None else not missed,

@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +57,39 @@ TIE_BREAKS: tuple[str, ...] = ("fps", "miou", "size")
 DROP_SCALE_PP = 1.0
 #: Float dust (FPS computed from milliseconds) must not decide a constraint.
 EPS = 1e-6
+
+
+@dataclass(frozen=True)
+class Constraints:
+    """What a variant must meet to be chosen; ``None`` leaves a bound unset.
+
+    ``max_condition_drop`` bounds the worst condition's mIoU drop (pp): the mean over all frames
+    hides a variant that lost the dusty or night frames, and a class the reference predicted by
+    mistake can even make a lossy variant look better on the mean.
+    """
+
+    min_fps: float | None = None
+    max_miou_drop: float | None = None
+    max_condition_drop: float | None = None
+
+    def items(self) -> list[tuple[str, float]]:
+        """The bounds that are set, in this order: (field name, limit)."""
+        return [(k, v) for k, v in asdict(self).items() if v is not None]
+
+    def stated(self) -> str:
+        """As the command line says them: ``--min-fps 20 and --max-miou-drop 0.3``."""
+        return " and ".join(f"{_flag(k)} {v:g}" for k, v in self.items())
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+#: The drop bounds: constraint name → (row field, what the report lacks when it is missing).
+DROP_BOUNDS: dict[str, tuple[str, str]] = {
+    "max_miou_drop": ("miou_drop_pp", "mIoU drop"),
+    "max_condition_drop": ("worst_drop_pp", "per-condition mIoU drop"),
+}
 
 
 # --- loading --------------------------------------------------------------------------------------
@@ -289,11 +322,10 @@ def _rank_key(row: Mapping[str, Any], sort: str) -> tuple[Any, ...]:
     return tuple(parts)
 
 
-def _failures(
-    row: Mapping[str, Any], min_fps: float | None, max_drop: float | None
-) -> dict[str, dict[str, Any]]:
+def _failures(row: Mapping[str, Any], constraints: Constraints) -> dict[str, dict[str, Any]]:
     """Each constraint the row fails: what it has, how far off, and the miss relative to the limit."""
     out: dict[str, dict[str, Any]] = {}
+    min_fps = constraints.min_fps
     if min_fps is not None:
         fps = row.get("fps_1")
         if fps is None:
@@ -308,22 +340,24 @@ def _failures(
                 "value": fps,
                 "phrase": f"reaches only {fps:.1f} FPS ({min_fps - fps:.1f} FPS short)",
             }
-    if max_drop is not None:
-        drop = row.get("miou_drop_pp")
+    for name, (field, what) in DROP_BOUNDS.items():
+        limit = getattr(constraints, name)
+        if limit is None:
+            continue
+        drop = row.get(field)
         if drop is None:
-            out["max_miou_drop"] = {
-                "text": f"fails --max-miou-drop {max_drop:g}: no mIoU drop in the report",
+            out[name] = {
+                "text": f"fails {_flag(name)} {limit:g}: no {what} in the report",
                 "rel": math.inf,
             }
-        elif drop - EPS > max_drop:
-            out["max_miou_drop"] = {
-                "text": (
-                    f"fails --max-miou-drop {max_drop:g}: drops {drop:.2f} pp "
-                    f"({drop - max_drop:.2f} pp over)"
-                ),
-                "rel": (drop - max_drop) / max(abs(max_drop), DROP_SCALE_PP),
+        elif drop - EPS > limit:
+            where = f" in {row.get('worst_condition')}" if name == "max_condition_drop" else ""
+            phrase = f"drops {drop:.2f} pp{where} ({drop - limit:.2f} pp over)"
+            out[name] = {
+                "text": f"fails {_flag(name)} {limit:g}: {phrase}",
+                "rel": (drop - limit) / max(abs(limit), DROP_SCALE_PP),
                 "value": drop,
-                "phrase": f"drops {drop:.2f} pp ({drop - max_drop:.2f} pp over)",
+                "phrase": phrase,
             }
     return out
 
@@ -344,8 +378,7 @@ def _first_difference(a: Mapping[str, Any], b: Mapping[str, Any], sort: str) -> 
 
 def decide(
     rows: Sequence[dict[str, Any]],
-    min_fps: float | None = None,
-    max_miou_drop: float | None = None,
+    constraints: Constraints | None = None,
     sort: str = "fps",
 ) -> dict[str, Any]:
     """Rank the rows, name the best feasible one, and give every other row its reason for losing.
@@ -355,18 +388,16 @@ def decide(
     if sort not in SORT_KEYS:
         raise CmsnetError(f"unknown sort key {sort!r}; choose from {', '.join(SORT_KEYS)}")
     key = SORT_KEYS[sort]
+    constraints = constraints or Constraints()
     ranked = sorted(rows, key=lambda r: _rank_key(r, sort))
-    fails = {r["name"]: _failures(r, min_fps, max_miou_drop) for r in ranked}
+    fails = {r["name"]: _failures(r, constraints) for r in ranked}
     feasible = [r for r in ranked if not fails[r["name"]] and r.get(key.field) is not None]
-    constraints = {"min_fps": min_fps, "max_miou_drop": max_miou_drop}
-    stated = " and ".join(
-        f"--{k.replace('_', '-')} {v:g}" for k, v in constraints.items() if v is not None
-    )
+    stated = constraints.stated()
     for i, r in enumerate(ranked, start=1):
         r["rank"] = i
         r["feasible"] = not fails[r["name"]]
     decision: dict[str, Any] = {
-        "constraints": constraints,
+        "constraints": asdict(constraints),
         "sort": sort,
         "best": None,
         "tie": None,
@@ -375,7 +406,7 @@ def decide(
         "summary": [],
     }
     if not feasible:
-        _explain_no_choice(decision, ranked, fails, key, stated)
+        _explain_no_choice(decision, ranked, fails, key, constraints)
         return decision
     best = feasible[0]
     decision["best"] = best["name"]
@@ -404,15 +435,16 @@ def _explain_no_choice(
     ranked: Sequence[dict[str, Any]],
     fails: Mapping[str, Mapping[str, Mapping[str, Any]]],
     key: SortKey,
-    stated: str,
+    constraints: Constraints,
 ) -> None:
     """With nothing feasible: say so, name the closest variant, and give each its failures."""
+    stated = constraints.stated()
     decision["summary"].append(
         f"No variant satisfies {stated}."
         if stated
         else f"No variant has a {key.label} value to rank by."
     )
-    closest = _closest(ranked, fails)
+    closest = _closest(ranked, fails, constraints)
     if closest:
         decision["closest"] = closest
         decision["summary"].append(closest["text"])
@@ -469,7 +501,9 @@ def _why_lost(
 
 
 def _closest(
-    ranked: Sequence[Mapping[str, Any]], fails: Mapping[str, Mapping[str, Mapping[str, Any]]]
+    ranked: Sequence[Mapping[str, Any]],
+    fails: Mapping[str, Mapping[str, Mapping[str, Any]]],
+    constraints: Constraints,
 ) -> dict[str, Any] | None:
     """The variant needing the smallest relaxation to become feasible, and of which constraint.
 
@@ -492,12 +526,10 @@ def _closest(
             # round towards admitting it, at the precision shown (ignoring float dust)
             relax.append(f"--min-fps to {math.floor(f['value'] * 10 + EPS) / 10:g}")
         else:
-            relax.append(f"--max-miou-drop to {math.ceil(f['value'] * 100 - EPS) / 100:g}")
-    met = [n for n in ("min_fps", "max_miou_drop") if n not in failed]
-    met_text = (
-        f"meets --{met[0].replace('_', '-')} but " if len(met) == 1 and len(failed) == 1 else ""
-    )
-    which = " and ".join(f"--{n.replace('_', '-')}" for n in failed)
+            relax.append(f"{_flag(name)} to {math.ceil(f['value'] * 100 - EPS) / 100:g}")
+    met = [_flag(n) for n, _ in constraints.items() if n not in failed]
+    met_text = f"meets {' and '.join(met)} but " if met and len(failed) == 1 else ""
+    which = " and ".join(_flag(n) for n in failed)
     text = (
         f"Closest to being met: {which}, by {r['name']}, which {met_text}"
         + " and ".join(f["phrase"] for f in failed.values())
@@ -511,8 +543,7 @@ def _closest(
 
 def compare(
     paths: Iterable[str | Path],
-    min_fps: float | None = None,
-    max_miou_drop: float | None = None,
+    constraints: Constraints | None = None,
     sort: str = "fps",
     allow_mixed: bool = False,
 ) -> dict[str, Any]:
@@ -532,6 +563,6 @@ def compare(
         if r["measured_on"]:
             notes.append(f"{r['name']}: latency from {r['bench']}, measured on {r['measured_on']}")
     mark_pareto(rows)
-    decision = decide(rows, min_fps, max_miou_drop, sort)
+    decision = decide(rows, constraints, sort)
     rows.sort(key=lambda r: r["rank"])
     return {"rows": rows, "decision": decision, "notes": notes}

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from ..pipeline import Log, output_lock, sigterm_as_interrupt
+from ..report.compare import Constraints
 from .plan import load_sweep, sweep_folder, write_recipes
 from .report import export_lines, summarise, summary_lines, write
 from .runner import run_variants
@@ -20,8 +21,7 @@ def run_sweep(
     out: Path | None = None,
     address: str | None = None,
     max_parallel: int | None = None,
-    min_fps: float | None = None,
-    max_miou_drop: float | None = None,
+    constraints: Constraints | None = None,
     allow_mixed: bool = False,
     log: Log = print,
 ) -> dict[str, Any]:
@@ -32,7 +32,7 @@ def run_sweep(
     with output_lock(folder), sigterm_as_interrupt():
         write_recipes(plan)
         run = run_variants(plan, out, address, max_parallel, log)
-        summary = summarise(plan, run, out, min_fps, max_miou_drop, allow_mixed)
+        summary = summarise(plan, run, out, constraints or Constraints(), allow_mixed)
         write(summary, folder)
     for line in export_lines(summary):
         log(line)

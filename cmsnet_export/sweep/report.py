@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from ..errors import CmsnetError
 from ..report import plots
-from ..report.compare import compare
+from ..report.compare import Constraints, compare
 from ..report.html import compare_table_rows, esc, figure_html, page, table_html
 from ..report.markdown import render_compare_markdown, table
 from .plan import SweepPlan, sweep_folder
@@ -44,13 +45,11 @@ def _exports(run: SweepRun) -> list[dict[str, Any]]:
     return out
 
 
-def _comparison(
-    paths: list[Path], min_fps: float | None, max_drop: float | None, allow_mixed: bool
-) -> dict[str, Any]:
+def _comparison(paths: list[Path], constraints: Constraints, allow_mixed: bool) -> dict[str, Any]:
     if not paths:
         return {"error": "no variant has finished, so there is nothing to compare"}
     try:
-        return compare(paths, min_fps, max_drop, "fps", allow_mixed)
+        return compare(paths, constraints, "fps", allow_mixed)
     except CmsnetError as exc:
         return {"error": str(exc)}
 
@@ -59,8 +58,7 @@ def summarise(
     plan: SweepPlan,
     run: SweepRun,
     out: Path,
-    min_fps: float | None,
-    max_miou_drop: float | None,
+    constraints: Constraints,
     allow_mixed: bool,
 ) -> dict[str, Any]:
     """sweep.json's content."""
@@ -90,14 +88,14 @@ def summarise(
         "sweep_sha256": plan.sha256,
         "folder": str(sweep_folder(out, plan.name)),
         "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-        "constraints": {"min_fps": min_fps, "max_miou_drop": max_miou_drop},
+        "constraints": asdict(constraints),
         "counts": {
             s: sum(v["status"] == s for v in variants)
             for s in ("finished", "skipped", "failed", "interrupted")
         },
         "variants": variants,
         "exports": _exports(run),
-        "compare": _comparison(done, min_fps, max_miou_drop, allow_mixed),
+        "compare": _comparison(done, constraints, allow_mixed),
     }
 
 
