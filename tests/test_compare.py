@@ -173,8 +173,14 @@ def test_sort_key_changes_the_choice(tmp_path: Path) -> None:
         fake_report("fast", fps=100, drop_pp=0.9),
         fake_report("accurate", fps=50, drop_pp=0.1),
     )
-    assert compare(paths, Constraints(max_miou_drop=1.0), sort="miou")["decision"]["best"] == "accurate"
-    assert compare(paths, Constraints(max_miou_drop=1.0), sort="drop")["decision"]["best"] == "accurate"
+    assert (
+        compare(paths, Constraints(max_miou_drop=1.0), sort="miou")["decision"]["best"]
+        == "accurate"
+    )
+    assert (
+        compare(paths, Constraints(max_miou_drop=1.0), sort="drop")["decision"]["best"]
+        == "accurate"
+    )
     assert compare(paths, Constraints(max_miou_drop=1.0))["decision"]["best"] == "fast"
     with pytest.raises(CmsnetError, match="unknown sort key 'speed'"):
         compare(paths, sort="speed")

@@ -271,37 +271,62 @@ def test_bad_keras_files_fail_with_one_line(
     assert not list(tmp_path.glob("out*"))  # nothing half-written
 
 
-def test_keras_weights_through_an_int8_recipe(
-    keras_cmsnet: Any, tiny_data: Path, tmp_path: Path
+#: The steps after the import: cm3_int8's, and cm3_pruned_int8's lossy prefix (a pruned and
+#: distilled Keras network, exported).
+KERAS_RECIPES = {
+    "int8": """  - remove: {softmax: argmax, dropout: true}
+  - fuse_bn: {}
+  - export: {opset: 17, simplify: true, dynamic_batch: true}
+  - quantize:
+      calibration: {frames: 4, split: train, method: percentile, percentile: 99.99}
+      per_channel: true
+      target: onnxruntime
+""",
+    "pruned": """  - remove: {softmax: argmax, dropout: true}
+  - prune: {ratio: 0.5, importance: l1}
+  - finetune: {steps: 2, batch_size: 2, crop: null, recalibrate_bn: 1, val: {split: val, count: 2}}
+  - fuse_bn: {}
+  - export: {opset: 17, simplify: true, dynamic_batch: true}
+""",
+}
+
+
+@pytest.mark.parametrize("steps", sorted(KERAS_RECIPES))
+def test_keras_weights_through_a_recipe(
+    keras_cmsnet: Any, tiny_data: Path, tmp_path: Path, steps: str
 ) -> None:
-    """``model: {keras_weights: …}`` in a cm3_int8-style recipe, at a small input, end to end."""
+    """``model: {keras_weights: …}`` in a shipped-style recipe, at a small input, end to end."""
     from cmsnet_export.bench import sha256
     from cmsnet_export.pipeline import run_recipe
 
     weights = keras_cmsnet("CM3", "even").weights  # weights fit any input size; run at 65×97
-    recipe = tmp_path / "keras_int8.yaml"
+    recipe = tmp_path / f"keras_{steps}.yaml"
     recipe.write_text(
-        f"""name: keras_int8
+        f"""name: keras_{steps}
 model: {{keras_weights: {weights}, arrangement: CM3, input_size: [65, 97]}}
 data: {{root: {tiny_data}, eval_split: test}}
 steps:
-  - remove: {{softmax: argmax, dropout: true}}
-  - fuse_bn: {{}}
-  - export: {{opset: 17, simplify: true, dynamic_batch: true}}
-  - quantize:
-      calibration: {{frames: 4, split: train, method: percentile, percentile: 99.99}}
-      per_channel: true
-      target: onnxruntime
-report:
+{KERAS_RECIPES[steps]}report:
   latency: {{iterations: 3, warmup: 1, batches: [1], threads: 1}}
   examples: 1
 """
     )
     folder = run_recipe(recipe, out_dir=tmp_path / "out", log=lambda _: None)
     report = json.loads((folder / "report.json").read_text())
-    assert (folder / "model.int8.onnx").is_file()
     assert report["model"]["config"]["padding"] == "tensorflow"
     assert report["model"]["input_shape"] == [1, 3, 65, 97]
     assert report["model"]["provenance"]["source_sha256"] == sha256(weights)
     assert report["model"]["checkpoint_sha256"] == sha256(weights)
     assert report["accuracy"]["miou_drop_pp"] is not None
+    if steps == "int8":
+        assert (folder / "model.int8.onnx").is_file()
+        return
+    prune = next(s for s in report["steps"] if s["name"] == "prune")["checks"]
+    widths = {name: w["after"] for name, w in prune["channels"].items()}
+    assert all(w < prune["channels"][n]["before"] for n, w in widths.items())
+    # the artefact holds the widths the report gives: output channels of its dense convs
+    graph = onnx.load(str(folder / "model.onnx")).graph
+    out_channels = sorted(
+        {int(i.dims[0]) for i in graph.initializer if len(i.dims) == 4 and i.dims[1] != 1}
+    )
+    assert set(widths.values()) <= set(out_channels)
