@@ -105,25 +105,60 @@ def _read_tensors(path: Path, allow_pickle: bool) -> tuple[dict[str, torch.Tenso
     return tensors, header
 
 
+def _recorded(path: Path, header: dict[str, str]) -> tuple[str | None, dict[str, Any]]:
+    """The arrangement JSON ``path`` records (its header's, else its sidecar's) and the sidecar:
+    one reading for :func:`load_checkpoint` and :func:`recorded_arrangement`."""
+    sidecar: dict[str, Any] = {}
+    if sidecar_path(path).is_file():
+        try:
+            sidecar = json.loads(sidecar_path(path).read_text())
+        except json.JSONDecodeError as exc:
+            raise CheckpointError(
+                f"sidecar is not valid JSON ({exc})", sidecar_path(path)
+            ) from None
+    raw = header.get("arrangement") or (
+        json.dumps(sidecar["config"]) if "config" in sidecar else None
+    )
+    return raw, sidecar
+
+
+def _stored_config(
+    raw: str | None, expected: ArrangementConfig | None, path: Path
+) -> ArrangementConfig:
+    """The recorded arrangement (a file recording no graph is :data:`LEGACY_GRAPH`'s), or
+    ``expected`` when nothing is recorded."""
+    if raw is None and expected is None:
+        raise CheckpointError("no arrangement recorded in the file or its sidecar", path)
+    try:
+        recorded = json.loads(raw) if raw else None
+        if not isinstance(recorded, dict | None):
+            raise ValueError("not a JSON object")
+        return (
+            ArrangementConfig.model_validate({**LEGACY_GRAPH, **recorded})
+            if recorded is not None
+            else expected.model_copy(update=LEGACY_GRAPH)  # type: ignore[union-attr]
+        )
+    except ValueError as exc:  # json.JSONDecodeError and pydantic's ValidationError are both
+        raise CheckpointError(f"recorded arrangement is invalid: {exc}", path) from None
+
+
 def recorded_arrangement(path: str | Path) -> str | None:
     """The arrangement name a checkpoint records, read from its header or sidecar alone.
 
     A sweep validates dozens of variants before anything runs; reading the weights of each to
     learn that a variant pairs CM4 weights with ``model.arrangement: CM5`` would cost seconds per
-    variant, the header costs nothing. ``None``: the file records none (or is not safetensors).
+    variant, the header costs nothing. ``None``: the file records none or cannot be read
+    (:func:`load_checkpoint` says what is wrong with it when it runs).
     """
     path = Path(path)
-    if path.suffix == ".safetensors" and path.is_file():
-        try:
-            with safe_open(str(path), "pt") as handle:
-                raw = (handle.metadata() or {}).get("arrangement")
-            if raw:
-                return str(ArrangementConfig.model_validate_json(raw).name)
-        except (SafetensorError, OSError, ValueError):
-            return None  # load_checkpoint says what is wrong with the file when it runs
     try:
-        return str(json.loads(sidecar_path(path).read_text())["arrangement"])
-    except (OSError, ValueError, KeyError, TypeError):
+        header: dict[str, str] = {}
+        if path.suffix == ".safetensors":
+            with safe_open(str(path), "pt") as handle:
+                header = handle.metadata() or {}
+        raw, _ = _recorded(path, header)
+        return _stored_config(raw, None, path).name if raw else None
+    except (CheckpointError, SafetensorError, OSError, ValueError):
         return None
 
 
@@ -137,30 +172,8 @@ def load_checkpoint(
     if not path.is_file():
         raise CheckpointError("checkpoint not found", path)
     tensors, header = _read_tensors(path, allow_pickle)
-    sidecar: dict[str, Any] = {}
-    if sidecar_path(path).is_file():
-        try:
-            sidecar = json.loads(sidecar_path(path).read_text())
-        except json.JSONDecodeError as exc:
-            raise CheckpointError(
-                f"sidecar is not valid JSON ({exc})", sidecar_path(path)
-            ) from None
-    raw = header.get("arrangement") or (
-        json.dumps(sidecar["config"]) if "config" in sidecar else None
-    )
-    if raw is None and expected is None:
-        raise CheckpointError("no arrangement recorded in the file or its sidecar", path)
-    try:
-        recorded = json.loads(raw) if raw else None
-        if not isinstance(recorded, dict | None):
-            raise ValueError("not a JSON object")
-        stored = (
-            ArrangementConfig.model_validate({**LEGACY_GRAPH, **recorded})
-            if recorded is not None
-            else expected.model_copy(update=LEGACY_GRAPH)  # type: ignore[union-attr]
-        )
-    except ValueError as exc:  # json.JSONDecodeError and pydantic's ValidationError are both
-        raise CheckpointError(f"recorded arrangement is invalid: {exc}", path) from None
+    raw, sidecar = _recorded(path, header)
+    stored = _stored_config(raw, expected, path)
     if expected is not None:
         differs = {
             key: (getattr(stored, key), getattr(expected, key))
