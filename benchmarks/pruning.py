@@ -4,11 +4,13 @@
         [--importance l1,bn_scale,taylor] [--iterations 100] [--plot pruning.png] [--data ROOT]
 
 Every variant starts from the recipe's checkpoint and runs the recipe's own ``remove``, ``prune``
-(ratio and importance swept), ``finetune`` (its settings as written, or skipped for the
-"no distill" row) and ``fuse_bn`` + ``export`` steps, so a row is what the recipe would ship in
-FP32 at that point. Accuracy is against the unpruned PyTorch FP32 reference on the recipe's eval
-frames; latency is ONNX Runtime, all variants timed interleaved in one loop so machine drift hits
-them alike. Prints a Markdown table; ``--plot`` writes mIoU against latency.
+(ratio and importance swept), ``finetune`` (its settings as written, BN recalibration included, or
+nothing at all for the "no distill" row) and ``fuse_bn`` + ``export`` steps, so a row is what the
+recipe would ship in FP32 at that point. Accuracy is against the unpruned PyTorch FP32 reference:
+the "choose on" columns on the val split (``--choose-on``), the others on the recipe's eval frames,
+so a row picked by its val numbers is reported on frames the choice never saw. Latency is ONNX
+Runtime, all variants timed interleaved in one loop so machine drift hits them alike. Prints a
+Markdown table; ``--plot`` writes mIoU and pixel agreement against latency.
 """
 
 from __future__ import annotations
@@ -35,7 +37,12 @@ def main() -> None:
     parser.add_argument("--importance", default="l1,bn_scale,taylor")
     parser.add_argument("--iterations", type=int, default=100)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--plot", type=Path, default=None, help="PNG: mIoU and pixel agreement against latency")
+    parser.add_argument(
+        "--choose-on", default="val", help="split of the columns a row is chosen by (not eval)"
+    )
+    parser.add_argument(
+        "--plot", type=Path, default=None, help="PNG: mIoU and pixel agreement against latency"
+    )
     args = parser.parse_args()
     quiet_onnxruntime()
     with RecipeVariants.opened(args.recipe, args.data, "cmsnet-prune-bench-") as v:
@@ -49,13 +56,15 @@ def _run(v: RecipeVariants, args: argparse.Namespace, parser: argparse.ArgumentP
     variants, rows = _build(
         v, [float(r) for r in args.ratios.split(",")], args.importance.split(",")
     )
+    chosen_on = v.score(variants, args.choose_on, args.threads)
     results, timed = v.measure(variants, args.iterations, args.threads)
     print(
-        f"\n{v.recipe.model.arrangement or ''} on {v.base.data.source}, {len(v.frames)} eval frames "
-        f"of split {v.recipe.data.eval_split}, {args.iterations} interleaved runs, "
-        f"{args.threads} threads\n"
+        f"\n{v.recipe.model.arrangement or ''} on {v.base.data.source}: choose on the "
+        f"{chosen_on['reference'].frames} frames of split {args.choose_on}, read the "
+        f"{len(v.frames)} frames of split {v.recipe.data.eval_split}; {args.iterations} "
+        f"interleaved runs, {args.threads} threads\n"
     )
-    points = _print_table(variants, rows, results, timed)
+    points = _print_table(variants, rows, chosen_on, results, timed)
     if args.plot is not None:
         _plot(points, args.plot)
         print(f"\nwrote {args.plot}")
@@ -91,27 +100,36 @@ def _build(
 def _print_table(
     variants: dict[str, Path],
     rows: dict[str, dict[str, Any]],
+    chosen_on: dict[str, Evaluation],
     results: dict[str, Evaluation],
     timed: dict[str, dict[str, Any]],
 ) -> list[tuple[str, float, float, float]]:
-    """The Markdown table; returns (name, mean ms, mIoU %, agreement %) per variant for the plot."""
-    ref = results["reference"].overall
+    """The Markdown table; returns (name, mean ms, mIoU %, agreement %) per variant for the plot.
+
+    The "choose on" columns (agreement and headline mIoU drop on the val split) are the ones to
+    pick a row by; the eval split's columns are what the row then delivers.
+    """
+    ref, ref_chosen = results["reference"].overall, chosen_on["reference"].overall
     full_macs = conv_macs(variants["unpruned"])
     print(
-        "| ratio | importance | distill | conv GMAC | MACs % | mIoU % | drop pp | headline drop pp "
-        "| worst condition pp | pixel agreement % | mean ms | speedup vs PyTorch | fine-tune min |"
+        "| ratio | importance | distill | conv GMAC | MACs % | choose on: agreement % "
+        "| choose on: headline drop pp | mIoU % | drop pp | headline drop pp | worst condition pp "
+        "| pixel agreement % | mean ms | speedup vs PyTorch | fine-tune min |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     points = []
     for name, path in variants.items():
         s, row, macs = results[name].overall, rows[name], conv_macs(path)
+        c = chosen_on[name]
         ms = timed[name]["mean_ms"]
         condition, condition_drop = worst_condition(results["reference"], results[name])
         distilled = {True: "yes", False: "no"}.get(row["distill"], "–")
         minutes = f"{row['minutes']:.1f}" if "minutes" in row else "–"
         print(
             f"| {row['ratio']:g} | {row['importance']} | {distilled} | {macs / 1e9:.2f} | "
-            f"{100 * macs / full_macs:.1f} | {100 * (s.miou or 0):.2f} | "
+            f"{100 * macs / full_macs:.1f} | {100 * (c.agreement or 0):.2f} | "
+            f"{miou_drop_pp(ref_chosen.miou_headline, c.overall.miou_headline) or 0:.2f} | "
+            f"{100 * (s.miou or 0):.2f} | "
             f"{miou_drop_pp(ref.miou, s.miou) or 0:.2f} | "
             f"{miou_drop_pp(ref.miou_headline, s.miou_headline) or 0:.2f} | "
             f"{condition} {condition_drop:.2f} | "

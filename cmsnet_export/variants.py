@@ -85,6 +85,27 @@ class RecipeVariants:
         assert ctx.onnx_path is not None
         return ctx.onnx_path
 
+    def score(
+        self, variants: dict[str, Path], split: str, threads: int = 2
+    ) -> dict[str, Evaluation]:
+        """Each variant and the reference ("reference") on every frame of ``split``.
+
+        A table a person chooses a row from needs a column of a split the rows were not
+        reported on: choose on val, read the eval split's numbers of the row chosen.
+        """
+        frames, images, labels = self.base.load(self.base.data.split(split))
+        return evaluate(
+            self._predictors(variants, threads), frames, images, labels, self.base.class_names
+        )
+
+    def _predictors(self, variants: dict[str, Path], threads: int) -> dict[str, Any]:
+        predictors: dict[str, Any] = {
+            "reference": TorchPredictor(self.base.reference, threads=threads)
+        }
+        return predictors | {
+            name: OrtPredictor(path, threads=threads) for name, path in variants.items()
+        }
+
     def measure(
         self, variants: dict[str, Path], iterations: int, threads: int
     ) -> tuple[dict[str, Evaluation], dict[str, dict[str, Any]]]:
@@ -92,10 +113,7 @@ class RecipeVariants:
 
         Timing is interleaved in one loop (:func:`time_interleaved`), so drift hits all alike.
         """
-        predictors: dict[str, Any] = {
-            "reference": TorchPredictor(self.base.reference, threads=threads)
-        }
-        predictors |= {name: OrtPredictor(path, threads=threads) for name, path in variants.items()}
+        predictors = self._predictors(variants, threads)
         results = evaluate(predictors, self.frames, self.images, self.labels, self.base.class_names)
         timed = time_interleaved(
             {"reference": (predictors["reference"].raw, "pytorch")}

@@ -237,6 +237,10 @@ def test_pruning_benchmark_runs_at_tiny_size(
         ["| 0.5", "l1", "yes"],
     ]
     shares = [float(r.split(" | ")[4]) for r in rows]  # conv MACs % of the unpruned export
+    # the columns to choose by come from the val split, the others from the eval split
+    assert "of split val, read the" in done.stdout and "of split test;" in done.stdout
+    chosen = [float(r.split(" | ")[5]) for r in rows]  # val pixel agreement with the unpruned
+    assert chosen[0] == 100.0 and all(0 < a <= 100 for a in chosen)
     assert shares[0] == 100.0 and shares[1] == shares[2] and 100 > shares[1] > shares[3] > 0
     assert plot.stat().st_size > 1000
 
