@@ -254,10 +254,12 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
                         optimizer=optimizer.state_dict(),
                         wall=state["wall"] + done - wall,
                         cpu=state["cpu"] + time.process_time() - cpu,
+                        final_loss=float(loss.detach()),
                     )
                     wall, cpu = done, time.process_time()
-                    if step + 1 < total:
-                        resume.save(state)
+                    # the last epoch too: a run that fails after the fine-tune (an INT8 budget
+                    # not met) is rerun with other quantize options, not another fine-tune
+                    resume.save(state)
     finally:
         torch.set_num_threads(threads)
         model.eval()
@@ -278,7 +280,7 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
         "resumed_from_step": resumed_from,
         "diverged_at_step": diverged,
         "targets": config.targets,
-        "final_loss": float(loss.detach()),
+        "final_loss": float(loss.detach()) if total > resumed_from else state["final_loss"],
         "epoch_seconds": state["epoch_seconds"],
         "wall_seconds": round(state["wall"], 1),
         "cpu_seconds": round(state["cpu"], 1),

@@ -282,6 +282,32 @@ def test_an_interrupted_finetune_resumes_where_it_stopped(
     assert len(again["epoch_seconds"]) == 3 and not (out / ".killed.resume").exists()
 
 
+def test_a_run_stopped_after_its_finetune_does_not_repeat_it(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Killed in a later step (or failed there: an INT8 budget not met, fixed in the quantize
+    options), the rerun keeps the finished fine-tune instead of repeating its last epoch."""
+    import dataclasses
+
+    def killed(config: object, ctx: object) -> None:
+        raise KeyboardInterrupt
+
+    out = tmp_path / "out"
+    recipe = write_recipe(tmp_path / "r.yaml", tiny_checkpoint, tiny_data, PRUNED)
+    real = STEPS["fuse_bn"]
+    monkeypatch.setitem(STEPS, "fuse_bn", dataclasses.replace(real, apply=killed))
+    with pytest.raises(SystemExit) as stopped:
+        main([str(recipe), "--out", str(out)])
+    assert stopped.value.code == 130 and not (out / "r").exists()
+    monkeypatch.setitem(STEPS, "fuse_bn", real)
+    main([str(recipe), "--out", str(out)])
+    report = json.loads((out / "r" / "report.json").read_text())
+    tuned = next(s for s in report["steps"] if s["name"] == "finetune")["checks"]
+    assert tuned["resumed_from_step"] == tuned["steps"] == 2
+    assert np.isfinite(tuned["final_loss"]) and tuned["final_loss"] > 0
+    assert not (out / ".r.resume").exists()
+
+
 def test_a_diverging_finetune_stops_with_one_clear_error(
     tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
 ) -> None:
