@@ -1,6 +1,10 @@
-# The pruned CM3 of cm3_pruned_int8 in FP16 (weights and activations; float32 input/output kept),
-# for GPU targets such as the Drive PX2's, where FP16 is the fast path and removed MACs count too.
-# On this CPU ONNX Runtime runs FP16 slower than FP32 (the report says so).
+# CM3 pruned as in cm3_pruned_int8, recovered with 400 more generated frames the unpruned network
+# labels, in FP16 (weights and activations; float32 input/output kept), for GPU targets such as
+# the Drive PX2's, where FP16 is the fast path and removed MACs count too. On this CPU ONNX Runtime
+# runs FP16 slower than FP32 (the report says so). The extra frames, measured on the same network
+# exported in FP32: test pixel agreement 96.32 -> 97.44 %, headline mIoU drop 6.67 -> 3.35 pp,
+# fine-tune 9.8 -> 20.7 CPU min (see the README); cm3_pruned_int8 keeps the shorter recovery,
+# because with this one its INT8 budget is not met (a condition bound, see the README).
 name: cm3_pruned_fp16
 model:
   checkpoint: ../artifacts/checkpoints/cm3.safetensors
@@ -12,10 +16,11 @@ steps:
   - remove: {softmax: argmax, dropout: true}
   - prune: {ratio: 0.4, importance: l1, round_to: 8}
   - finetune:
-      epochs: 12
+      epochs: 8
       lr: 0.001           # 0.01 diverged (NaN at step 7 after recalibrate_bn; 0.003: loss 3.0 at step 30, 0.001: 0.88)
       targets: distill
       temperature: 2.0
+      frames: {split: train, generated: 400}   # 161 train + 400 generated frames per epoch
       val: {split: val, count: 8}
       keep_best: true
       recalibrate_bn: 16   # BN statistics re-estimated after pruning, before training: measured on CM3

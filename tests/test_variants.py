@@ -6,7 +6,6 @@ not see an earlier one's BN fusion or files), and all variants are scored agains
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import torch
@@ -28,8 +27,7 @@ def test_forks_own_their_model_and_folder_and_are_measured_together(
     tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
 ) -> None:
     recipe = write_recipe(tmp_path / "variants.yaml", tiny_checkpoint, tiny_data, STEPS_YAML)
-    v = RecipeVariants.load(recipe, None, "cmsnet-test-variants-")
-    try:
+    with RecipeVariants.opened(recipe, None, "cmsnet-test-variants-") as v:
         assert set(v.steps) == {"remove", "fuse_bn", "export"} and len(v.frames) > 0
         ctx = v.fork(v.base, model=v.base.reference)
         assert ctx.model is not v.base.reference and ctx.workdir == v.base.workdir
@@ -46,5 +44,9 @@ def test_forks_own_their_model_and_folder_and_are_measured_together(
         assert set(results) == set(timed) == {"reference", "exact"}
         assert results["exact"].agreement is not None and results["exact"].agreement > 0.999
         assert timed["exact"]["iterations"] == 2 and timed["reference"]["mean_ms"] > 0
-    finally:
-        shutil.rmtree(v.work)
+        # the scores on a split of one's choice (the column a row is chosen by) are the same
+        # mechanism: every frame of that split, reference first
+        val = v.score({"exact": path}, "val", threads=1)
+        assert val["reference"].frames == len(v.base.data.split("val"))
+        assert val["exact"].agreement is not None and val["exact"].agreement > 0.999
+    assert not v.work.exists()  # the scratch folder goes with the block
