@@ -23,6 +23,7 @@ from onnxruntime.quantization import QuantFormat, quantize_static
 
 from cmsnet_export.errors import RecipeError
 from cmsnet_export.log_setup import quiet_onnxruntime
+from cmsnet_export.metrics import miou_drop_pp
 from cmsnet_export.quantization import FrameReader, select_calibration_frames
 from cmsnet_export.scoring import Evaluation, worst_condition
 from cmsnet_export.steps import STEPS
@@ -116,8 +117,8 @@ def _print_table(
         s = ev.overall
         condition, worst = worst_condition(results["reference"], ev)
         print(
-            f"| {name} | {100 * (s.miou or 0):.2f} | {100 * ((ref.miou or 0) - (s.miou or 0)):.2f} | "
-            f"{100 * ((ref.miou_headline or 0) - (s.miou_headline or 0)):.2f} | {condition} {worst:.2f} | "
+            f"| {name} | {100 * (s.miou or 0):.2f} | {miou_drop_pp(ref.miou, s.miou) or 0:.2f} | "
+            f"{miou_drop_pp(ref.miou_headline, s.miou_headline) or 0:.2f} | {condition} {worst:.2f} | "
             f"{100 * (ev.agreement or 0):.2f} | {timed[name]['mean_ms']:.1f} | "
             f"{timed['reference']['mean_ms'] / timed[name]['mean_ms']:.2f} |"
         )

@@ -238,7 +238,9 @@ def test_pruning_benchmark_runs_at_tiny_size(
     ]
     shares = [float(r.split(" | ")[4]) for r in rows]  # conv MACs % of the unpruned export
     # the columns to choose by come from the val split, the others from the eval split
-    assert "of split val, read the" in done.stdout and "of split test;" in done.stdout
+    val_frames = len(scan_kamino(tiny_data).split("val"))
+    assert f"choose on the {val_frames} frames of split val, read the" in done.stdout
+    assert "of split test;" in done.stdout
     chosen = [float(r.split(" | ")[5]) for r in rows]  # val pixel agreement with the unpruned
     assert chosen[0] == 100.0 and all(0 < a <= 100 for a in chosen)
     assert shares[0] == 100.0 and shares[1] == shares[2] and 100 > shares[1] > shares[3] > 0

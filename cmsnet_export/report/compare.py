@@ -85,10 +85,11 @@ def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-#: The drop bounds: constraint name → (row field, what the report lacks when it is missing).
-DROP_BOUNDS: dict[str, tuple[str, str]] = {
-    "max_miou_drop": ("miou_drop_pp", "mIoU drop"),
-    "max_condition_drop": ("worst_drop_pp", "per-condition mIoU drop"),
+#: The drop bounds: constraint name → (row field, what the report lacks when it is missing,
+#: the row field that says where the drop is, if any).
+DROP_BOUNDS: dict[str, tuple[str, str, str | None]] = {
+    "max_miou_drop": ("miou_drop_pp", "mIoU drop", None),
+    "max_condition_drop": ("worst_drop_pp", "per-condition mIoU drop", "worst_condition"),
 }
 
 
@@ -340,7 +341,7 @@ def _failures(row: Mapping[str, Any], constraints: Constraints) -> dict[str, dic
                 "value": fps,
                 "phrase": f"reaches only {fps:.1f} FPS ({min_fps - fps:.1f} FPS short)",
             }
-    for name, (field, what) in DROP_BOUNDS.items():
+    for name, (field, what, where_field) in DROP_BOUNDS.items():
         limit = getattr(constraints, name)
         if limit is None:
             continue
@@ -351,7 +352,7 @@ def _failures(row: Mapping[str, Any], constraints: Constraints) -> dict[str, dic
                 "rel": math.inf,
             }
         elif drop - EPS > limit:
-            where = f" in {row.get('worst_condition')}" if name == "max_condition_drop" else ""
+            where = f" in {row.get(where_field)}" if where_field else ""
             phrase = f"drops {drop:.2f} pp{where} ({drop - limit:.2f} pp over)"
             out[name] = {
                 "text": f"fails {_flag(name)} {limit:g}: {phrase}",
