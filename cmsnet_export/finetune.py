@@ -20,6 +20,7 @@ import math
 import os
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, cast
 
@@ -173,8 +174,44 @@ class _Resume:
         os.replace(tmp, self.path)
 
 
+@dataclass
+class _Run:
+    """What every phase of one fine-tune reads."""
+
+    ctx: StepContext
+    config: FinetuneOptions
+    frames: list[Frame]
+    images: np.ndarray
+    labels: np.ndarray
+    val_images: np.ndarray | None
+    optimizer: torch.optim.Optimizer
+    augment: AugmentConfig
+    per_epoch: int
+    total: int
+    resume: _Resume
+
+
 def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
-    """Fine-tune ``ctx.model`` in place; returns the numbers for the report."""
+    """Fine-tune ``ctx.model`` in place; returns the numbers for the report.
+
+    The phases: the frames, a fresh start (or the saved state of an interrupted run), the
+    training loop (state saved after every epoch), and the kept epoch with its record.
+    """
+    run = _prepare(ctx, config)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(ctx.threads)
+    try:
+        state = _start(run)
+        resumed_from = state["step"]
+        diverged, loss = _train(run, state)
+    finally:
+        torch.set_num_threads(threads)
+        ctx.model.eval()
+    return _finish(run, state, resumed_from, diverged, loss)
+
+
+def _prepare(ctx: StepContext, config: FinetuneOptions) -> _Run:
+    """The training frames (a split, plus generated ones), the val frames, the optimizer."""
     selected = ctx.data.split(config.frames.split)[: config.frames.count]
     frames, images, labels = ctx.load(selected)
     if config.frames.generated:
@@ -189,107 +226,141 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
     val_images = (
         ctx.load(ctx.data.split(config.val.split)[: config.val.count])[1] if config.val else None
     )
-    model, teacher = ctx.model, ctx.reference.eval()
     per_epoch = math.ceil(len(images) / config.batch_size)
-    total = config.steps or (config.epochs or 1) * per_epoch
-    optimizer = (
-        torch.optim.Adam(model.parameters(), lr=config.lr)
+    parameters = ctx.model.parameters()
+    optimizer: torch.optim.Optimizer = (
+        torch.optim.Adam(parameters, lr=config.lr)
         if config.optimizer == "adam"
-        else torch.optim.SGD(model.parameters(), lr=config.lr, momentum=0.9)
+        else torch.optim.SGD(parameters, lr=config.lr, momentum=0.9)
     )
-    augment = AugmentConfig.model_validate({"crop": config.crop})
-    threads = torch.get_num_threads()
-    torch.set_num_threads(ctx.threads)
-    resume = _Resume(ctx, config, frames)
-    state = resume.load()
+    return _Run(
+        ctx,
+        config,
+        frames,
+        images,
+        labels,
+        val_images,
+        optimizer,
+        AugmentConfig.model_validate({"crop": config.crop}),
+        per_epoch,
+        config.steps or (config.epochs or 1) * per_epoch,
+        _Resume(ctx, config, frames),
+    )
+
+
+def _start(run: _Run) -> dict[str, Any]:
+    """The state of an interrupted run of the same fine-tune, or a fresh one (BN recalibrated
+    if asked, and the distance to the teacher before any training as epoch 0)."""
+    ctx, config, model = run.ctx, run.config, run.ctx.model
+    state = run.resume.load()
     if state is not None:
         model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        ctx.log(f"fine-tune: resumed at step {state['step']} of {total} ({resume.path})")
-    else:
-        if config.recalibrate_bn:
-            recalibrate_batchnorm(model, images, augment, config, ctx.seed)
-        history = (
-            [{"epoch": 0, **agreement_with_teacher(model, teacher, val_images)}]
-            if val_images is not None
-            else []
-        )
-        state = {
-            "step": 0,
-            "history": history,
-            "epoch_seconds": [],
-            "wall": 0.0,
-            "cpu": 0.0,
-            "best_kl": history[0]["kl"] if config.keep_best else None,
-            "best": copy.deepcopy(model.state_dict()) if config.keep_best else None,
-        }
-    resumed_from = state["step"]
-    diverged: int | None = None
-    wall, cpu = time.perf_counter(), time.process_time()
-    epoch_start = wall
+        run.optimizer.load_state_dict(state["optimizer"])
+        ctx.log(f"fine-tune: resumed at step {state['step']} of {run.total} ({run.resume.path})")
+        return state
+    if config.recalibrate_bn:
+        recalibrate_batchnorm(model, run.images, run.augment, config, ctx.seed)
+    history = (
+        [{"epoch": 0, **agreement_with_teacher(model, ctx.reference.eval(), run.val_images)}]
+        if run.val_images is not None
+        else []
+    )
+    return {
+        "step": 0,
+        "history": history,
+        "epoch_seconds": [],
+        "wall": 0.0,
+        "cpu": 0.0,
+        "best_kl": history[0]["kl"] if config.keep_best else None,
+        "best": copy.deepcopy(model.state_dict()) if config.keep_best else None,
+    }
+
+
+def _train(run: _Run, state: dict[str, Any]) -> tuple[int | None, torch.Tensor]:
+    """The steps left, each batch drawn from ``(seed, step)``; returns the step a non-finite
+    loss stopped it at (None if none) and the last loss."""
+    ctx, config = run.ctx, run.config
+    model, teacher = ctx.model, ctx.reference.eval()
+    clock = {"wall": time.perf_counter(), "cpu": time.process_time()}
+    clock["epoch"] = clock["wall"]
     loss = torch.zeros(())
-    try:
-        with progress_bar() as bar:
-            task = bar.add_task("fine-tuning", total=total, completed=resumed_from, info="")
-            for step in range(resumed_from, total):
-                rng = np.random.default_rng([ctx.seed, step])
-                size = max(2, min(config.batch_size, len(images)))
-                idx = rng.choice(len(images), size=size, replace=False)
-                x, y = augment_batch(images[idx], labels[idx], augment, rng)
-                for group in optimizer.param_groups:
-                    group["lr"] = config.lr * (1 - step / total) ** 0.9
-                loss = _loss(config, model, teacher, x, y)
-                if not torch.isfinite(loss):  # every later step would be NaN too: stop here
-                    diverged = step + 1
-                    break
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
-                bar.update(task, advance=1, info=f"loss {loss.item():.4f}")
-                if (step + 1) % per_epoch == 0 or step + 1 == total:
-                    now = time.perf_counter()
-                    state["epoch_seconds"].append(round(now - epoch_start, 2))
-                    epoch_start = now
-                    if val_images is not None:
-                        row = agreement_with_teacher(model, teacher, val_images)
-                        state["history"].append({"epoch": len(state["epoch_seconds"]), **row})
-                        if state["best"] is not None and row["kl"] < state["best_kl"]:
-                            state["best_kl"] = row["kl"]
-                            state["best"] = copy.deepcopy(model.state_dict())
-                    done = time.perf_counter()
-                    state.update(
-                        step=step + 1,
-                        model=model.state_dict(),
-                        optimizer=optimizer.state_dict(),
-                        wall=state["wall"] + done - wall,
-                        cpu=state["cpu"] + time.process_time() - cpu,
-                        final_loss=float(loss.detach()),
-                    )
-                    wall, cpu = done, time.process_time()
-                    # the last epoch too: a run that fails after the fine-tune (an INT8 budget
-                    # not met) is rerun with other quantize options, not another fine-tune
-                    resume.save(state)
-    finally:
-        torch.set_num_threads(threads)
-        model.eval()
+    with progress_bar() as bar:
+        task = bar.add_task("fine-tuning", total=run.total, completed=state["step"], info="")
+        for step in range(state["step"], run.total):
+            rng = np.random.default_rng([ctx.seed, step])
+            size = max(2, min(config.batch_size, len(run.images)))
+            idx = rng.choice(len(run.images), size=size, replace=False)
+            x, y = augment_batch(run.images[idx], run.labels[idx], run.augment, rng)
+            for group in run.optimizer.param_groups:
+                group["lr"] = config.lr * (1 - step / run.total) ** 0.9
+            loss = _loss(config, model, teacher, x, y)
+            if not torch.isfinite(loss):  # every later step would be NaN too: stop here
+                return step + 1, loss
+            run.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            run.optimizer.step()
+            bar.update(task, advance=1, info=f"loss {loss.item():.4f}")
+            if (step + 1) % run.per_epoch == 0 or step + 1 == run.total:
+                _end_of_epoch(run, state, step + 1, loss, clock)
+    return None, loss
+
+
+def _end_of_epoch(
+    run: _Run, state: dict[str, Any], steps_done: int, loss: torch.Tensor, clock: dict[str, float]
+) -> None:
+    """Time the epoch, measure it on val (keeping the best), save the state to resume from."""
+    model = run.ctx.model
+    now = time.perf_counter()
+    state["epoch_seconds"].append(round(now - clock["epoch"], 2))
+    clock["epoch"] = now
+    if run.val_images is not None:
+        row = agreement_with_teacher(model, run.ctx.reference.eval(), run.val_images)
+        state["history"].append({"epoch": len(state["epoch_seconds"]), **row})
+        if state["best"] is not None and row["kl"] < state["best_kl"]:
+            state["best_kl"] = row["kl"]
+            state["best"] = copy.deepcopy(model.state_dict())
+    done = time.perf_counter()
+    state.update(
+        step=steps_done,
+        model=model.state_dict(),
+        optimizer=run.optimizer.state_dict(),
+        wall=state["wall"] + done - clock["wall"],
+        cpu=state["cpu"] + time.process_time() - clock["cpu"],
+        final_loss=float(loss.detach()),
+    )
+    clock["wall"], clock["cpu"] = done, time.process_time()
+    # the last epoch too: a run that fails after the fine-tune (an INT8 budget not met) is
+    # rerun with other quantize options, not another fine-tune
+    run.resume.save(state)
+
+
+def _finish(
+    run: _Run,
+    state: dict[str, Any],
+    resumed_from: int,
+    diverged: int | None,
+    loss: torch.Tensor,
+) -> dict[str, Any]:
+    """Keep the best epoch (or say why the run stopped), and the record for the report."""
+    ctx, config = run.ctx, run.config
     if diverged is not None:
-        what = f"fine-tune diverged at step {diverged} of {total} (loss {loss.item()})"
+        what = f"fine-tune diverged at step {diverged} of {run.total} (loss {loss.item()})"
         if state["best"] is None:
             raise CmsnetError(f"{what}; lower finetune.lr (now {config.lr}) or use keep_best")
         ctx.log(f"warning: {what}; keeping the epoch closest to the teacher")
         ctx.notes.append(f"{what}: the epoch closest to the teacher on val was kept")
     if state["best"] is not None:
-        model.load_state_dict(state["best"])
+        ctx.model.load_state_dict(state["best"])
     history = state["history"]
     return {
-        "frames": len(frames),
+        "frames": len(run.frames),
         "generated_frames": config.frames.generated,
         "split": config.frames.split,
-        "steps": total,
+        "steps": run.total,
         "resumed_from_step": resumed_from,
         "diverged_at_step": diverged,
         "targets": config.targets,
-        "final_loss": float(loss.detach()) if total > resumed_from else state["final_loss"],
+        "final_loss": float(loss.detach()) if run.total > resumed_from else state["final_loss"],
         "epoch_seconds": state["epoch_seconds"],
         "wall_seconds": round(state["wall"], 1),
         "cpu_seconds": round(state["cpu"], 1),
