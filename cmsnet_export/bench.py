@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import functools
 import hashlib
 import json
+import math
 import os
 import platform
 import subprocess
@@ -23,8 +25,9 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 
@@ -322,6 +325,151 @@ def time_runs(run: Callable[[Any], object], x: Any, iterations: int, warmup: int
     return samples
 
 
+@dataclass(frozen=True)
+class StopRule:
+    """Stop timing once the median's ``ci`` interval lies within ±``rel_halfwidth`` of it.
+
+    Runs are timed in blocks (:data:`BLOCK` runs of each runtime, alternating which goes first);
+    each block gives one value: its median time alone, or, timing a reference and an artefact
+    together, the ratio of their block medians (their speedup in that block). What is estimated
+    is the median of those block values, with the distribution-free interval for a median
+    (:func:`median_interval`): it assumes only that blocks are independent draws with a common
+    median, not that times are normal, and it is robust to what this machine does to single
+    runs (a stalled run moves one block median a little, never the interval's ends by much).
+    Within a block the two runtimes see the same load, so the ratio cancels the drift that a
+    pooled ratio of means would carry; the block, not the run, is the independent unit.
+    The rule is checked after every block from ``min_runs`` runs of each on: stopping when an
+    interval is narrow enough is a fixed-width sequential interval (Chow and Robbins, 1965),
+    whose coverage tends to the nominal one as the width shrinks; the width depends on the
+    spread, not on where the estimate lies, so stopping does not pick a lucky value.
+    ``min_runs`` is raised, if need be, to the blocks the interval needs at all (6 at 95 %).
+    """
+
+    #: the recipe schema (pydantic) validates this dataclass as it is, unknown keys refused
+    __pydantic_config__: ClassVar[dict[str, str]] = {"extra": "forbid"}
+
+    ci: float = 0.95
+    rel_halfwidth: float = 0.03
+    min_runs: int = 30
+
+    def __post_init__(self) -> None:
+        if not 0.5 < self.ci < 1:
+            raise ValueError(f"ci must lie strictly between 0.5 and 1, got {self.ci}")
+        if not 0 < self.rel_halfwidth < 1:
+            raise ValueError(
+                f"rel_halfwidth must lie strictly between 0 and 1, got {self.rel_halfwidth}"
+            )
+        if self.min_runs < 1:
+            raise ValueError(f"min_runs must be at least 1, got {self.min_runs}")
+
+
+#: Timed runs of each runtime per block: the unit the stop rule counts as independent. Small
+#: enough that 30 runs give the 6 blocks a 95 % median interval needs, large enough that one
+#: stalled run does not decide a block's median.
+BLOCK = 5
+#: The confidence of the interval reported when no stop rule is used (a fixed count).
+REPORTED_CI = 0.95
+
+
+def median_interval(values: Sequence[float], ci: float) -> tuple[float, float, float] | None:
+    """The order-statistic interval for the median of ``values``: (low, high, coverage).
+
+    For n independent draws the interval between the k-th smallest and the k-th largest holds
+    the true median with probability 1 − 2·P(Binomial(n, ½) ≤ k − 1), whatever the distribution;
+    k is the largest that keeps that coverage (returned, exact) at least ``ci``. None when even
+    the full range [min, max] covers less (fewer than 6 values at 95 %).
+    """
+    n = len(values)
+    ordered = sorted(values)
+    below = 0.0  # P(Binomial(n, 1/2) <= k - 1)
+    best = None
+    for k in range(1, (n + 1) // 2 + 1):
+        below += math.comb(n, k - 1) / 2**n
+        coverage = 1 - 2 * below
+        if coverage < ci:
+            break
+        best = (ordered[k - 1], ordered[n - k], coverage)
+    return best
+
+
+def blocks_needed(ci: float) -> int:
+    """The fewest blocks whose [min, max] covers the median with probability ``ci``."""
+    return max(1, math.ceil(math.log2(2 / (1 - ci))))
+
+
+def time_blocks(
+    runs: Sequence[Callable[[], object]],
+    iterations: int,
+    warmup: int,
+    stop: StopRule | None,
+    on_block: Callable[[int], None] | None = None,
+) -> tuple[list[list[float]], list[dict[str, Any]]]:
+    """Time each of ``runs`` in alternating blocks until ``stop`` holds or ``iterations`` runs.
+
+    Returns the milliseconds of each run of each, and one record per estimated value: the
+    median block time for a lone runtime, else the median block ratio of the first runtime to
+    each other (its speedup), with its interval, the rule and the runs it took
+    (:class:`StopRule` says why these statistics). With several runtimes each block is led by
+    one untimed run: alternating run by run would let one runtime's thread pool, still spinning
+    after its last call, steal cores from the other (seen here: ONNX Runtime 45 → 58 ms right
+    after a PyTorch call). ``on_block(runs)`` is called after every block (progress bars).
+    """
+    for _ in range(warmup):
+        for run in runs:
+            run()
+    samples: list[list[float]] = [[] for _ in runs]
+    values: list[list[float]] = [[] for _ in runs[1:]] if len(runs) > 1 else [[]]
+    least = max(stop.min_runs, BLOCK * blocks_needed(stop.ci)) if stop else iterations
+    ci = stop.ci if stop else REPORTED_CI
+    stopped = False
+    while len(samples[0]) < iterations and not stopped:
+        count = min(BLOCK, iterations - len(samples[0]))
+        order = list(range(len(runs)))
+        for i in order if len(values[0]) % 2 == 0 else order[::-1]:
+            if len(runs) > 1:
+                runs[i]()  # untimed: lets the other runtime's threads go quiet
+            for _ in range(count):
+                start = time.perf_counter()
+                runs[i]()
+                samples[i].append((time.perf_counter() - start) * 1000)
+        medians = [float(np.median(s[-count:])) for s in samples]
+        for j, series in enumerate(values):
+            series.append(medians[0] / medians[j + 1] if len(runs) > 1 else medians[0])
+        if on_block is not None:
+            on_block(count)
+        if stop is not None and len(samples[0]) >= least:
+            stopped = all(_within(series, ci, stop.rel_halfwidth) for series in values)
+    record = {
+        "rule": asdict(stop) if stop else None,
+        "block": BLOCK,
+        "runs": len(samples[0]),
+        "max_runs": iterations,
+        "stopped_by": "interval" if stopped else "count",
+    }
+    statistic = "median of block ratios" if len(runs) > 1 else "median of block medians (ms)"
+    return samples, [
+        {"statistic": statistic, **_estimate(series, ci), **record} for series in values
+    ]
+
+
+def _estimate(series: Sequence[float], ci: float) -> dict[str, Any]:
+    interval = median_interval(series, ci)
+    return {
+        "estimate": float(np.median(series)),
+        "interval": [interval[0], interval[1]] if interval else None,
+        "confidence": round(interval[2], 4) if interval else None,
+        "blocks": len(series),
+    }
+
+
+def _within(series: Sequence[float], ci: float, rel_halfwidth: float) -> bool:
+    interval = median_interval(series, ci)
+    if interval is None:
+        return False
+    middle = float(np.median(series))
+    return max(middle - interval[0], interval[1] - middle) <= rel_halfwidth * middle
+
+
 def bench(
     onnx_path: str | Path,
     runtime: str = "onnxruntime",
@@ -331,12 +479,14 @@ def bench(
     batches: Sequence[int] = (1, 4),
     threads: int = 2,
     seed: int = 0,
+    stop: StopRule | None = StopRule(),
 ) -> dict[str, Any]:
     """Time ``onnx_path`` at each batch size on random inputs; returns the bench record.
 
-    A graph with a static batch of 1 is timed at batch 1 only; the other batch sizes are listed
-    under ``skipped`` with the reason, not treated as an error (it is how TensorRT-bound
-    artefacts are exported).
+    ``iterations`` runs per batch size at most, fewer once ``stop`` holds for the median
+    latency (None: exactly ``iterations``). A graph with a static batch of 1 is timed at batch
+    1 only; the other batch sizes are listed under ``skipped`` with the reason, not treated as
+    an error (it is how TensorRT-bound artefacts are exported).
     """
     path = Path(onnx_path)
     _check_arguments(path, iterations, warmup, batches)
@@ -352,7 +502,7 @@ def bench(
     runner.run(random_input(runner.shape, runner.dtype, first, seed))
     # what the session holds once loaded and warmed on one frame: weights, arena, kernels
     runtime_mb = round(rss_mb() - runner.rss_loaded_mb, 1)
-    latency, skipped = _time_batches(runner, batches, iterations, warmup, threads, seed)
+    latency, skipped = _time_batches(runner, batches, iterations, warmup, threads, seed, stop)
     return {
         "kind": "cmsnet-bench",
         "version": 1,
@@ -363,6 +513,7 @@ def bench(
         "runtime": runner.runtime,
         "threads": threads,
         "iterations": iterations,
+        "stop": asdict(stop) if stop else None,
         "warmup": warmup,
         "input": {
             "name": runner.input_name,
@@ -393,6 +544,7 @@ def _time_batches(
     warmup: int,
     threads: int,
     seed: int,
+    stop: StopRule | None,
 ) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
     """Statistics per batch size, and the batch sizes a static-batch graph cannot take."""
     latency: dict[str, dict[str, Any]] = {}
@@ -405,8 +557,10 @@ def _time_batches(
             )
             continue
         x = random_input(runner.shape, runner.dtype, batch, seed)
-        samples = time_runs(runner.run, x, iterations, warmup)
-        latency[str(batch)] = stats(samples, batch, runner.runtime, threads)
+        (samples,), (timing,) = time_blocks(
+            [functools.partial(runner.run, x)], iterations, warmup, stop
+        )
+        latency[str(batch)] = {**stats(samples, batch, runner.runtime, threads), "timing": timing}
     return latency, skipped
 
 
@@ -424,7 +578,7 @@ def fresh_process_memory_mb(
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.json"
         command = [sys.executable, str(Path(__file__).resolve()), str(path), "--runtime", runtime]
-        command += ["--iterations", "1", "--warmup", "0", "--batches", "1"]
+        command += ["--iterations", "1", "--warmup", "0", "--batches", "1", "--no-stop"]
         command += ["--threads", str(threads), "--out", str(out)]
         if providers:
             command += ["--providers", ",".join(providers)]
@@ -455,10 +609,34 @@ def summary_lines(result: dict[str, Any]) -> list[str]:
         lines.append(
             f"batch {batch}: {s['mean_ms']:.2f} ms ± {s['std_pct']:.1f} % "
             f"(p50 {s['p50_ms']:.2f}, p99 {s['p99_ms']:.2f}), {s['fps']:.1f} FPS, {s['iterations']} runs"
+            + _stop_text(s.get("timing"))
         )
     for batch, why in result["skipped"].items():
         lines.append(f"batch {batch}: {why}")
     return lines
+
+
+def _stop_text(timing: dict[str, Any] | None) -> str:
+    """How a batch's timing ended, for the summary line ("" for records from before the rule)."""
+    if not timing:
+        return ""
+    interval = timing["interval"]
+    spread = f" [{interval[0]:.2f}, {interval[1]:.2f}]" if interval else ""
+    why = {"interval": "stopped: interval within the rule", "count": "the full count"}
+    return (
+        f"; median of block medians {timing['estimate']:.2f} ms{spread}, "
+        f"{why[timing['stopped_by']]}"
+    )
+
+
+def stop_rule(ci: float, rel_halfwidth: float, min_runs: int, enabled: bool) -> StopRule | None:
+    """The rule from command-line options (both CLIs), with the option names in the error."""
+    if not enabled:
+        return None
+    try:
+        return StopRule(ci, rel_halfwidth, min_runs)
+    except ValueError as exc:
+        raise CmsnetError(f"stop rule: {exc} (--stop-ci, --stop-halfwidth, --min-runs)") from None
 
 
 def parse_batches(text: str) -> list[int]:
@@ -479,8 +657,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--providers", default="", help="comma-separated, e.g. CUDAExecutionProvider"
     )
-    parser.add_argument("--iterations", type=int, default=500)
+    parser.add_argument("--iterations", type=int, default=500, help="runs per batch, at most")
     parser.add_argument("--warmup", type=int, default=20)
+    parser.add_argument("--stop-ci", type=float, default=StopRule.ci)
+    parser.add_argument("--stop-halfwidth", type=float, default=StopRule.rel_halfwidth)
+    parser.add_argument("--min-runs", type=int, default=StopRule.min_runs)
+    parser.add_argument(
+        "--no-stop", action="store_true", help="time exactly --iterations runs (no stop rule)"
+    )
     parser.add_argument("--batches", default="1,4")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", type=Path, default=None)
@@ -494,6 +678,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.warmup,
             parse_batches(args.batches),
             args.threads,
+            stop=stop_rule(args.stop_ci, args.stop_halfwidth, args.min_runs, not args.no_stop),
         )
         out = write_bench(result, args.out)
     except CmsnetError as exc:

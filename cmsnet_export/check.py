@@ -264,4 +264,4 @@ def _latency(
         iterations=iterations,
         warmup=1,
         threads=threads,
-    )
+    ).stats

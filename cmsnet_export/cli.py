@@ -301,17 +301,28 @@ def bench(
     providers: Annotated[
         str, typer.Option(help="comma-separated ORT providers, or the OpenVINO device")
     ] = "",
-    iterations: Annotated[int, typer.Option(min=1)] = 500,
+    iterations: Annotated[int, typer.Option(min=1, help="runs per batch, at most")] = 500,
     warmup: Annotated[int, typer.Option(min=0)] = 20,
     batches: Annotated[str, typer.Option(help="comma-separated batch sizes")] = "1,4",
     threads: Annotated[int, typer.Option(min=1)] = 2,
     out: Annotated[
         Path | None, typer.Option(help="JSON to write (default <stem>.bench-<host>.json)")
     ] = None,
+    stop_ci: Annotated[float, typer.Option(help="stop rule: the interval's confidence")] = 0.95,
+    stop_halfwidth: Annotated[
+        float, typer.Option(help="stop rule: once the interval is within ± this of the median")
+    ] = 0.03,
+    min_runs: Annotated[int, typer.Option(help="stop rule: at least this many runs")] = 30,
+    no_stop: Annotated[
+        bool, typer.Option("--no-stop", help="time exactly --iterations runs")
+    ] = False,
 ) -> None:
-    """Time an artefact on this machine (numpy + a runtime only); JSON for `compare`."""
+    """Time an artefact on this machine (numpy + a runtime only); JSON for `compare`.
+
+    Timing stops once the median latency's interval is tight (docs/timing.md), at most
+    --iterations runs per batch size."""
     from .bench import bench as time_artefact
-    from .bench import parse_batches, write_bench
+    from .bench import parse_batches, stop_rule, write_bench
 
     result = time_artefact(
         artifact,
@@ -321,6 +332,7 @@ def bench(
         warmup,
         parse_batches(batches),
         threads,
+        stop=stop_rule(stop_ci, stop_halfwidth, min_runs, not no_stop),
     )
     console.print_bench(result, write_bench(result, out))
 

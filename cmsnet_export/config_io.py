@@ -33,7 +33,7 @@ def format_validation_error(exc: ValidationError) -> str:
     for err in exc.errors():
         loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
         message = err["msg"]
-        if err["type"] == "extra_forbidden":
+        if err["type"] in ("extra_forbidden", "unexpected_keyword_argument"):  # models, dataclasses
             message = "unknown key"
         lines.append(f"{loc}: {message}")
     return "; ".join(lines)

@@ -1,21 +1,23 @@
 """The timing harness: warm-up, interleaved runs, and the thesis's statistics.
 
-Reference and artefact are timed in the same loop, alternating which goes first, so drift of this
-noisy machine (other processes, turbo, thermal) hits both alike; the ratio of their means is what
-the report calls speedup.
+Reference and artefact are timed in the same loop, in short blocks alternating which goes first,
+so drift of this noisy machine (other processes, turbo, thermal) hits both alike; the median of
+the blocks' ratios is what the report calls speedup, and timing stops once its interval is tight
+(:class:`~cmsnet_export.bench.StopRule`, :func:`~cmsnet_export.bench.time_blocks`).
 """
 
 from __future__ import annotations
 
 import ctypes
+import functools
 import resource
-import time
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from .bench import stats
+from .bench import StopRule, stats, time_blocks
 
 Runner = Callable[[np.ndarray], object]
 
@@ -42,6 +44,16 @@ def keep_heap_mapped(threshold: int = 1 << 30) -> bool:
     )
 
 
+@dataclass
+class Interleaved:
+    """What :func:`time_interleaved` measured: each runner's statistics (:func:`stats`), and for
+    each runner after the first its speedup record: the first's median block time over its own,
+    with the interval, the stop rule and the runs it took (:func:`time_blocks`)."""
+
+    stats: dict[str, dict[str, Any]]
+    speedups: dict[str, dict[str, Any]]
+
+
 def time_interleaved(
     runners: Mapping[str, tuple[Runner, str]],
     inputs: Mapping[str, np.ndarray],
@@ -49,39 +61,29 @@ def time_interleaved(
     iterations: int,
     warmup: int,
     threads: int,
-    block: int = 10,
-) -> dict[str, dict[str, Any]]:
+    stop: StopRule | None = None,
+) -> Interleaved:
     """Time every runner on its prepared input, alternating between them in short blocks.
 
     ``runners`` maps a name to (callable, runtime name); ``inputs`` holds each runner's batch,
-    already in its own layout, so only inference is timed. Alternating run by run would let one
-    runtime's thread pool, still spinning after its last call, steal cores from the other (seen
-    here: ONNX Runtime 45 → 58 ms right after a PyTorch call); blocks of ``block`` runs, each led
-    by one untimed run, keep drift shared while each runtime is timed on a quiet machine.
+    already in its own layout, so only inference is timed. ``iterations`` runs of each, or fewer
+    once ``stop`` holds for every ratio to the first runner (the reference).
     """
     from .progress import progress_bar  # rich: keep this module importable without it
 
     keep_heap_mapped()
     names = list(runners)
-    samples: dict[str, list[float]] = {n: [] for n in names}
-    for _ in range(warmup):
-        for n in names:
-            runners[n][0](inputs[n])
+    calls = [functools.partial(runners[n][0], inputs[n]) for n in names]
     with progress_bar() as bar:
         task = bar.add_task(f"timing batch {batch}", total=iterations, info=", ".join(names))
-        rounds = 0
-        while len(samples[names[0]]) < iterations:
-            count = min(block, iterations - len(samples[names[0]]))
-            for n in names if rounds % 2 == 0 else names[::-1]:
-                run, x = runners[n][0], inputs[n]
-                run(x)  # untimed: lets the other runtime's threads go quiet
-                for _ in range(count):
-                    start = time.perf_counter()
-                    run(x)
-                    samples[n].append((time.perf_counter() - start) * 1000)
-            rounds += 1
-            bar.advance(task, count)
-    return {n: stats(samples[n], batch, runners[n][1], threads) for n in names}
+        samples, records = time_blocks(
+            calls, iterations, warmup, stop, on_block=lambda count: bar.advance(task, count)
+        )
+        bar.update(task, total=len(samples[0]))  # the rule may have stopped it early
+    return Interleaved(
+        {n: stats(samples[i], batch, runners[n][1], threads) for i, n in enumerate(names)},
+        dict(zip(names[1:], records, strict=False)),
+    )
 
 
 def peak_rss_mb() -> float:

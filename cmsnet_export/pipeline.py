@@ -510,12 +510,16 @@ def build(
 
 
 def measure_latency(built: Built, predictors: Predictors, log: Log) -> None:
-    """Latency, interleaved, same inputs and threads; then the artefact's memory in a fresh
-    process. Nothing else should run on the machine meanwhile."""
+    """Latency, interleaved, same inputs and threads, until the recipe's stop rule holds; then
+    the artefact's memory in a fresh process. Nothing else should run on the machine meanwhile.
+
+    The speedup is the median of the blocks' reference/artefact ratios, with its interval
+    (:class:`~cmsnet_export.bench.StopRule` says why); the means stay in the latency table.
+    """
     report, lat = built.report, built.recipe.report.latency
     ref_predictor, art_predictor = predictors.reference, predictors.artifact
     log("timing reference and artefact (interleaved)")
-    report["latency"] = {"artifact": {}, "reference": {}}
+    report["latency"] = {"artifact": {}, "reference": {}, "speedup": {}}
     for batch in lat.batches:
         if isinstance(art_predictor.batch_dim, int) and art_predictor.batch_dim != batch:
             report["notes"].append(f"batch {batch} not timed: the graph has a static batch of 1")
@@ -534,13 +538,13 @@ def measure_latency(built: Built, predictors: Predictors, log: Log) -> None:
             iterations=lat.iterations if batch == 1 else (lat.iterations_batched or lat.iterations),
             warmup=lat.warmup,
             threads=lat.threads,
+            stop=lat.stop,
         )
-        report["latency"]["artifact"][str(batch)] = timed["artifact"]
-        report["latency"]["reference"][str(batch)] = timed["reference"]
-    b1 = report["latency"]["artifact"].get("1")
-    report["speedup"] = (
-        report["latency"]["reference"]["1"]["mean_ms"] / b1["mean_ms"] if b1 else None
-    )
+        for who in ("artifact", "reference"):
+            report["latency"][who][str(batch)] = timed.stats[who]
+        report["latency"]["speedup"][str(batch)] = timed.speedups["artifact"]
+    b1 = report["latency"]["speedup"].get("1")
+    report["speedup"] = b1["estimate"] if b1 else None
     report["memory"] = {
         "runtime_mb": fresh_process_memory_mb(built.artifact, lat.providers, lat.threads),
         "peak_rss_mb": 0.0,

@@ -14,6 +14,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, model_validator
 
+from .bench import StopRule
 from .config_io import format_validation_error, read_yaml, validate
 from .errors import RecipeError
 from .steps import STEPS
@@ -74,9 +75,19 @@ class DataRef(_Strict):
 
 
 class LatencyConfig(_Strict):
-    iterations: int = Field(500, ge=1, description="timed runs at batch 1 (the thesis used 500)")
+    iterations: int = Field(
+        500,
+        ge=1,
+        description="timed runs of each at batch 1, at most (exactly, with stop: null; the thesis "
+        "used 500)",
+    )
     iterations_batched: int | None = Field(
-        None, ge=1, description="timed runs at batch sizes > 1 (default: iterations)"
+        None, ge=1, description="the same at batch sizes > 1 (default: iterations)"
+    )
+    stop: StopRule | None = Field(
+        StopRule(),
+        description="stop once the speedup's interval is this tight (docs/timing.md); null: "
+        "time exactly iterations runs",
     )
     warmup: int = Field(20, ge=0)
     batches: list[int] = Field(default_factory=lambda: [1, 4], min_length=1)

@@ -123,5 +123,5 @@ class RecipeVariants:
             iterations=iterations,
             warmup=5,
             threads=threads,
-        )
+        ).stats
         return results, timed

@@ -82,3 +82,40 @@ def _compare_cells(r: Mapping[str, Any]) -> list[str]:
         "◆" if r.get("pareto") else "",
         str(r.get("measured_on") or (r.get("machine") or {}).get("cpu") or MISSING),
     ]
+
+
+def speedup_interval(latency: Mapping[str, Any], batch: str = "1") -> str:
+    """The batch's speedup interval as "[low, high]" ("" for a report without one)."""
+    interval = ((latency.get("speedup") or {}).get(batch) or {}).get("interval")
+    return f"[{num(interval[0])}, {num(interval[1])}]" if interval else ""
+
+
+def timing_lines(latency: Mapping[str, Any]) -> list[str]:
+    """Per batch: the speedup with its interval, the runs timed and why timing stopped."""
+    lines = []
+    for batch, r in (latency.get("speedup") or {}).items():
+        rule = r.get("rule")
+        if r["interval"]:
+            spread = (
+                f"{speedup_interval(latency, batch)}, {pct(r['confidence'], 1)} % interval of "
+                f"the median of {r['blocks']} block ratios"
+            )
+        else:
+            spread = f"no interval: {r['blocks']} block(s) of {r['block']} are too few"
+        if rule is None:
+            why = "a fixed count (no stop rule)"
+        else:
+            bound = (
+                f"{pct(rule['ci'], 0)} % interval within ±{pct(rule['rel_halfwidth'], 1)} %, "
+                f"at least {rule['min_runs']} runs"
+            )
+            why = (
+                f"stopped by the rule ({bound})"
+                if r["stopped_by"] == "interval"
+                else f"the most allowed; the rule ({bound}) had not held"
+            )
+        lines.append(
+            f"batch {batch}: speedup ×{num(r['estimate'])} ({spread}); {r['runs']} runs of "
+            f"each of at most {r['max_runs']}, {why}"
+        )
+    return lines

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from . import plots
-from .format import compare_table_rows, gmacs, mib, num, pct
+from .format import compare_table_rows, gmacs, mib, num, pct, speedup_interval, timing_lines
 from .markdown import budget_table, float_nodes, frame_lists
 
 CSS = """
@@ -115,7 +115,8 @@ def headline_html(report: Mapping[str, Any]) -> str:
         f"(reference {esc(pct(acc['reference'].get('miou')))} % → artefact "
         f"{esc(pct(acc['artifact'].get('miou')))} %), pixel agreement "
         f"{esc(pct(acc.get('pixel_agreement'), 3))} %, "
-        f"<strong>speedup ×{esc(num(report.get('speedup')))}</strong> at batch 1 "
+        f"<strong>speedup ×{esc(num(report.get('speedup')))}</strong> "
+        f"{esc(speedup_interval(lat))} at batch 1 "
         f"({esc(num(art1.get('fps'), '.1f'))} FPS vs {esc(num(ref1.get('fps'), '.1f'))} FPS "
         f"reference), {gmacs(macs)} GMACs, {model.get('params_keras', 0):,} params (Keras count), "
         f"{mib(report.get('artifact_bytes', 0))} MiB."
@@ -232,6 +233,7 @@ def render_html(
         _figures_html(report),
         "<h2>Latency</h2>",
         _latency_table(report["latency"]),
+        "".join(f"<p>{esc(line)}</p>" for line in timing_lines(report["latency"])),
         _accuracy_tables(report["accuracy"]),
         _budget_html(report),
         _examples_html(examples, examples_limit),

@@ -1,0 +1,177 @@
+"""The stop rule: interleaved blocks, the median interval, and when timing stops.
+
+The loop is driven by a fake clock (each call advances it by a seeded draw), so what the rule does
+is tested exactly and at no cost; the recipe and ``bench`` tests time real graphs at tiny size.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import write_recipe
+
+from cmsnet_export import bench
+from cmsnet_export.bench import BLOCK, StopRule, median_interval, time_blocks
+from cmsnet_export.cli import main
+from cmsnet_export.errors import CmsnetError
+
+
+class Clock:
+    """A perf_counter that only moves when a fake runtime runs."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+    def runtime(self, ms: float, spread: float, seed: int, drift: float = 0.0):
+        """A runtime taking ``ms`` × lognormal(0, spread) ms, slowing by ``drift`` per call
+        (a machine getting busier slows everything on it alike)."""
+        rng = np.random.default_rng(seed)
+        calls = [0]
+
+        def run() -> None:
+            calls[0] += 1
+            self.now += ms * (1 + drift * calls[0]) * rng.lognormal(0, spread) / 1000
+
+        return run
+
+
+@pytest.fixture
+def clock(monkeypatch: pytest.MonkeyPatch) -> Clock:
+    c = Clock()
+    monkeypatch.setattr(bench.time, "perf_counter", c)
+    return c
+
+
+def test_timing_stops_once_the_speedup_interval_is_tight(clock: Clock) -> None:
+    rule = StopRule(ci=0.95, rel_halfwidth=0.03, min_runs=30)
+    runs = [clock.runtime(40, 0.05, 1), clock.runtime(10, 0.05, 2)]
+    samples, (record,) = time_blocks(runs, iterations=500, warmup=2, stop=rule)
+    assert record["stopped_by"] == "interval"
+    assert 30 <= record["runs"] < 500 and record["runs"] % BLOCK == 0
+    assert len(samples[0]) == len(samples[1]) == record["runs"]
+    low, high = record["interval"]
+    assert low <= 4.0 <= high and record["estimate"] == pytest.approx(4.0, rel=0.03)
+    assert max(record["estimate"] - low, high - record["estimate"]) <= 0.03 * record["estimate"]
+    assert record["confidence"] >= 0.95 and record["blocks"] == record["runs"] // BLOCK
+    assert record["rule"] == {"ci": 0.95, "rel_halfwidth": 0.03, "min_runs": 30}
+    # the same draws capped one block earlier: the rule had not held yet (it stops at the first
+    # block where it holds)
+    _, (earlier,) = time_blocks(
+        [clock.runtime(40, 0.05, 1), clock.runtime(10, 0.05, 2)],
+        iterations=record["runs"] - BLOCK,
+        warmup=2,
+        stop=rule,
+    )
+    assert earlier["stopped_by"] == "count"
+
+
+def test_a_noisier_machine_takes_more_runs_and_the_count_caps_them(clock: Clock) -> None:
+    rule = StopRule(rel_halfwidth=0.03, min_runs=30)
+    quiet = time_blocks([clock.runtime(40, 0.05, 1), clock.runtime(10, 0.05, 2)], 500, 0, rule)
+    noisy = time_blocks([clock.runtime(40, 0.25, 1), clock.runtime(10, 0.25, 2)], 500, 0, rule)
+    assert quiet[1][0]["runs"] < noisy[1][0]["runs"]
+    _, (capped,) = time_blocks([clock.runtime(40, 0.6, 1), clock.runtime(10, 0.6, 2)], 60, 0, rule)
+    assert capped["runs"] == 60 and capped["stopped_by"] == "count"
+
+
+def test_without_a_rule_the_count_is_exact_and_the_interval_reported(clock: Clock) -> None:
+    samples, (record,) = time_blocks(
+        [clock.runtime(40, 0.05, 1), clock.runtime(10, 0.05, 2)], 103, 0, None
+    )
+    assert len(samples[0]) == len(samples[1]) == 103  # a last, shorter block
+    assert record["rule"] is None and record["stopped_by"] == "count" and record["runs"] == 103
+    assert record["interval"][0] <= record["estimate"] <= record["interval"][1]
+    assert record["confidence"] >= 0.95
+
+
+def test_shared_drift_leaves_the_speedup_where_it_is(clock: Clock) -> None:
+    """The machine slows both runtimes by 2× over the run; the blocks' ratio does not move, the
+    pooled ratio of means of the two runtimes timed one after the other would."""
+    runs = [clock.runtime(40, 0.02, 1, drift=0.01), clock.runtime(10, 0.02, 2, drift=0.01)]
+    _, (record,) = time_blocks(runs, 100, 0, None)
+    assert record["estimate"] == pytest.approx(4.0, rel=0.02)
+
+
+def test_a_lone_runtime_stops_on_its_median_time(clock: Clock) -> None:
+    (samples,), (record,) = time_blocks([clock.runtime(25, 0.03, 3)], 500, 0, StopRule())
+    assert record["stopped_by"] == "interval" and len(samples) == record["runs"] < 500
+    assert record["statistic"].startswith("median of block medians")
+    assert record["estimate"] == pytest.approx(25, rel=0.03)
+
+
+def test_the_median_interval_covers_as_it_says() -> None:
+    rng = np.random.default_rng(0)
+    for n in (6, 12, 31):
+        hits = 0
+        for _ in range(3000):
+            draws = rng.lognormal(0.0, 0.4, n)  # skewed, as latencies are; true median 1
+            low, high, coverage = median_interval(draws, 0.95)
+            hits += low <= 1.0 <= high
+        assert coverage >= 0.95 and hits / 3000 >= 0.94
+    assert median_interval([1.0, 2.0, 3.0, 4.0, 5.0], 0.95) is None  # 5 values: 93.75 % at best
+
+
+def test_a_bad_rule_is_refused() -> None:
+    for bad in ({"ci": 1.0}, {"rel_halfwidth": 0.0}, {"min_runs": 0}):
+        with pytest.raises(ValueError):
+            StopRule(**bad)
+    with pytest.raises(CmsnetError, match="--stop-ci"):
+        bench.stop_rule(1.5, 0.03, 30, True)
+
+
+def test_the_report_says_how_timing_stopped(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    steps = (
+        "  - remove: {softmax: argmax, dropout: true}\n  - fuse_bn: {}\n  - export: {opset: 17}\n"
+    )
+    recipe = write_recipe(tmp_path / "timed.yaml", tiny_checkpoint, tiny_data, steps)
+    text = recipe.read_text().replace(
+        "latency: {iterations: 3,",
+        "latency: {stop: {ci: 0.9, rel_halfwidth: 0.5, min_runs: 10}, iterations: 200,",
+    )
+    recipe.write_text(text)
+    main([str(recipe), "--out", str(tmp_path / "out")])
+    folder = tmp_path / "out" / "timed"
+    report = json.loads((folder / "report.json").read_text())
+    record = report["latency"]["speedup"]["1"]
+    # ±50 % holds about as soon as there are enough blocks: 10 runs, but 5 blocks for 90 %
+    assert record["stopped_by"] == "interval" and 25 <= record["runs"] < 200
+    assert record["rule"] == {"ci": 0.9, "rel_halfwidth": 0.5, "min_runs": 10}
+    assert report["latency"]["artifact"]["1"]["iterations"] == record["runs"]
+    assert report["speedup"] == record["estimate"]
+    assert report["recipe"]["report"]["latency"]["stop"]["ci"] == 0.9
+    line = (
+        f"{record['runs']} runs of each of at most 200, stopped by the rule "
+        "(90 % interval within ±50.0 %, at least 10 runs)"
+    )
+    assert line in (folder / "report.md").read_text()
+    assert line in (folder / "report.html").read_text()
+    low, high = record["interval"]
+    assert f"[{low:.2f}, {high:.2f}]" in (folder / "report.md").read_text()
+
+
+def test_bench_stops_and_says_so(tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path) -> None:
+    steps = "  - remove: {softmax: argmax}\n  - export: {opset: 17}\n"
+    recipe = write_recipe(tmp_path / "timed.yaml", tiny_checkpoint, tiny_data, steps)
+    main([str(recipe), "--out", str(tmp_path / "out")])
+    folder = tmp_path / "out" / "timed"
+    out = tmp_path / "bench.json"
+    main(["bench", str(folder / "model.onnx"), "--batches", "1", "--threads", "1",
+          "--iterations", "400", "--stop-halfwidth", "0.5", "--min-runs", "10",
+          "--out", str(out)])  # fmt: skip
+    result = json.loads(out.read_text())
+    timing = result["latency"]["1"]["timing"]
+    assert result["stop"] == {"ci": 0.95, "rel_halfwidth": 0.5, "min_runs": 10}
+    assert timing["stopped_by"] == "interval" and 30 <= timing["runs"] < 400  # 6 blocks: 95 %
+    assert result["latency"]["1"]["iterations"] == timing["runs"]
+    main(["bench", str(folder / "model.onnx"), "--batches", "1", "--threads", "1",
+          "--iterations", "7", "--no-stop", "--out", str(out)])  # fmt: skip
+    fixed = json.loads(out.read_text())
+    assert fixed["stop"] is None and fixed["latency"]["1"]["iterations"] == 7
