@@ -330,15 +330,17 @@ class Predictors:
 class Built:
     """A recipe's artefact built, scored and tidied in its folder: everything but its latency.
 
-    Plain data (no session, no network), so the timing phase may run in another process: a
-    sweep times each variant alone on its machine, after the parallel building is done.
+    Plain data (no session, no network), so the timing phase may run in another process, later:
+    a sweep keeps it on its shared folder until the variant's node is free to time it. Of the
+    eval frames it keeps only what timing and report.html use (the first ones, with both
+    networks' labels for the examples).
     """
 
     recipe: Recipe
     workdir: Path
     artifact: Path
     report: dict[str, Any]
-    results: dict[str, Any]
+    predictions: dict[str, list[np.ndarray]]  # "reference"/"artifact": the examples' labels
     images: np.ndarray
     labels: np.ndarray
     seconds: float
@@ -495,14 +497,15 @@ def build(
         recipe, ctx, predictors, eval_frames, eval_images, eval_labels, report
     )
     prune_files(ctx)
+    kept = max(recipe.report.examples, *recipe.report.latency.batches)
     built = Built(
         recipe,
         workdir,
         ctx.onnx_path,
         report,
-        results,
-        eval_images,
-        eval_labels,
+        {name: r.predictions for name, r in results.items()},
+        eval_images[:kept],
+        eval_labels[:kept],
         time.time() - started,
         peak_rss_mb(),
     )
@@ -565,7 +568,7 @@ def write_report(built: Built, seconds: float) -> None:
     (workdir / "report.json").write_text(json.dumps(report, indent=2))
     write_markdown(report, workdir / "report.md")
     write_html(
-        report, workdir / "report.html", examples=(built.images, built.labels, built.results)
+        report, workdir / "report.html", examples=(built.images, built.labels, built.predictions)
     )
 
 

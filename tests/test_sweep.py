@@ -204,7 +204,7 @@ def test_a_killed_sweep_resumes(cluster: str, first, setup) -> None:
     assert code == 0 and sorted(statuses.values()) == ["finished", "skipped"]
     assert statuses[done[0].parent.name] == "skipped" and done[0].stat().st_mtime_ns == mtime
     assert all(r.exists() for r in reports)
-    assert not list((out / ".sweep" / "staging").glob("*/*"))
+    assert not list((out / ".sweep" / "built").glob("*"))  # nothing left waiting for timing
 
 
 def test_bad_variants_are_refused_before_anything_runs(setup) -> None:
@@ -230,13 +230,54 @@ def test_bad_variants_are_refused_before_anything_runs(setup) -> None:
     assert not out.exists()
 
 
-def _refused(sweep: Path, out: Path) -> tuple[int, str]:
+def _refused(sweep: Path, out: Path, *extra: str) -> tuple[int, str]:
     from cmsnet_export.progress import console
 
     with console.capture() as captured:
         try:
-            main(["sweep", str(sweep), "--out", str(out)])
+            main(["sweep", str(sweep), "--out", str(out), *extra])
             code = 0
         except SystemExit as exc:
             code = int(exc.code or 0)
     return code, captured.get()
+
+
+def test_data_sets_every_variants_root(cluster: str, setup: dict[str, Path]) -> None:
+    """``sweep --data ROOT`` as a recipe run's ``--data``: the base names a root that does not
+    exist, the variant runs on ROOT, and its recipe file (what a rerun skips by) says so."""
+    out = setup["base"] / "with-data"
+    elsewhere = setup["base"] / "no-such-root"
+    sweep = write_sweep(setup["base"] / "data.yaml", setup["checkpoint"], elsewhere,
+                        "\n  steps.quantize:\n    fp32: null\n")  # fmt: skip
+    code, summary = _sweep(sweep, out, "--data", str(setup["data"]))
+    (variant,) = summary["variants"]
+    assert code == 0 and variant["status"] == "finished", variant["error"]
+    report = json.loads((out / "tiny_fp32" / "report.json").read_text())
+    assert report["data"]["root"] == str(setup["data"].resolve())
+    assert f"root: {setup['data'].resolve()}" in Path(variant["recipe"]).read_text()
+    code, again = _sweep(sweep, out, "--data", str(setup["data"]))
+    assert code == 0 and again["variants"][0]["status"] == "skipped"
+
+
+def test_data_applies_to_listed_recipes_and_is_checked(setup: dict[str, Path]) -> None:
+    from cmsnet_export.sweep import load_sweep
+
+    recipe = setup["base"] / "listed.yaml"
+    recipe.write_text(
+        f"name: listed\nmodel: {{checkpoint: {setup['checkpoint'].name}}}\n"
+        f"data: {{root: elsewhere}}\nsteps:\n{EXACT.replace('    -', '  -')}"
+    )
+    sweep = setup["base"] / "listed-sweep.yaml"
+    sweep.write_text("name: listed-sweep\nrecipes: [listed.yaml]\n")
+    out = setup["base"] / "listed-out"
+    (plain,) = load_sweep(sweep, out).variants
+    assert plain.path == recipe and plain.recipe.data.root == setup["base"] / "elsewhere"
+    (variant,) = load_sweep(sweep, out, setup["data"]).variants
+    assert variant.recipe.data.root == setup["data"].resolve()
+    assert variant.recipe.model.checkpoint == setup["checkpoint"]  # relative to listed.yaml
+    assert variant.path.parent == out / "sweep-listed-sweep" / "recipes"
+    assert variant.sha256 != plain.sha256
+    code, err = _refused(sweep, out, "--data", str(setup["base"] / "missing"))
+    assert code == 2 and err.count("\n") == 1
+    assert "--data: Kamino root does not exist" in err and str(setup["base"] / "missing") in err
+    assert not out.exists()

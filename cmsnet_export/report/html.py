@@ -201,9 +201,8 @@ def _examples_html(
 ) -> str:
     if examples is None:
         return ""
-    images, labels, results = examples
-    ref = getattr(results.get("reference"), "predictions", None) or []
-    art = getattr(results.get("artifact"), "predictions", None) or []
+    images, labels, predicted = examples
+    ref, art = predicted.get("reference") or [], predicted.get("artifact") or []
     fig = plots.example_strip(images, labels, ref, art, limit=limit)
     if fig is None:
         return ""
@@ -313,7 +312,7 @@ def write_html(
     path: Path,
     examples: tuple[np.ndarray, np.ndarray, dict[str, Any]] | None = None,
 ) -> None:
-    """Write report.html; ``examples`` = (images, labels, {"reference"/"artifact": Evaluation})."""
+    """Write report.html; ``examples`` = (images, labels, {"reference"/"artifact": labels})."""
     Path(path).write_text(render_html(report, examples), encoding="utf-8")
 
 

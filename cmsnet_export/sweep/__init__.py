@@ -24,10 +24,13 @@ def run_sweep(
     constraints: Constraints | None = None,
     allow_mixed: bool = False,
     log: Log = print,
+    data: Path | None = None,
 ) -> dict[str, Any]:
-    """Validate every variant, run the unfinished ones, write OUT/sweep-NAME/sweep.{json,md,html}."""
+    """Validate every variant, run the unfinished ones, write OUT/sweep-NAME/sweep.{json,md,html}.
+
+    ``data``: the Kamino root of every variant (a recipe run's ``--data``)."""
     out = (out or Path("artifacts")).resolve()
-    plan = load_sweep(Path(sweep_file), out)
+    plan = load_sweep(Path(sweep_file), out, data)
     folder = sweep_folder(out, plan.name)
     with output_lock(folder), sigterm_as_interrupt():
         write_recipes(plan)

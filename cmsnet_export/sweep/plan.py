@@ -24,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..checkpoint import recorded_arrangement
 from ..config_io import read_yaml, validate
-from ..errors import CmsnetError, RecipeError
+from ..errors import CmsnetError, DataError, RecipeError
 from ..models.cmsnet import arrangement
 from ..recipe import Recipe, load_recipe
 from ..steps import STEPS
@@ -165,8 +165,11 @@ def _base(sweep: SweepFile, folder: Path) -> dict[str, Any]:
     return raw
 
 
-def _grid(sweep: SweepFile, folder: Path) -> list[tuple[str, dict[str, str], str]]:
-    """(name, labels, YAML text) of every point of the axes' product."""
+def _grid(
+    sweep: SweepFile, folder: Path, data: Path | None
+) -> list[tuple[str, dict[str, str], str]]:
+    """(name, labels, YAML text) of every point of the axes' product (``data``: every
+    variant's ``data.root``, whatever the base and the axes say)."""
     base = _base(sweep, folder)
     for key, value in sweep.set.items():
         try:
@@ -186,9 +189,25 @@ def _grid(sweep: SweepFile, folder: Path) -> list[tuple[str, dict[str, str], str
             except RecipeError as exc:
                 raise RecipeError(f"variant {name}: {key}: {exc.message}") from None
         recipe["name"] = name
+        if data is not None:
+            apply_axis(recipe, "data.root", str(data))
         _resolve_paths(recipe, folder)
         out.append((name, labels, yaml.safe_dump(recipe, sort_keys=False)))
     return out
+
+
+def _listed(file: Path, data: Path) -> tuple[str, dict[str, str], str]:
+    """A listed recipe file with ``data.root`` set to ``data``: written out as a generated
+    variant, so its sha256 (what a rerun skips by) says which data it ran on."""
+    try:
+        raw = read_yaml(file)
+    except RecipeError as exc:
+        raise RecipeError(f"recipes: {file}: {exc.message}") from None
+    if not isinstance(raw, dict):
+        raise RecipeError(f"recipes: {file}: expected a recipe mapping")
+    _resolve_paths(raw, file.parent)
+    apply_axis(raw, "data.root", str(data))
+    return str(raw.get("name") or file.stem), {}, yaml.safe_dump(raw, sort_keys=False)
 
 
 def _validated(name: str, path: Path, check_path: Path | None = None) -> tuple[Recipe, str]:
@@ -214,22 +233,34 @@ def sweep_folder(out: Path, name: str) -> Path:
     return out / f"sweep-{name}"
 
 
-def load_sweep(path: Path, out: Path) -> SweepPlan:
+def load_sweep(path: Path, out: Path, data: Path | None = None) -> SweepPlan:
     """Expand and validate every variant; nothing is written (their recipe files go in the
-    sweep's folder under ``out`` only once :func:`write_recipes` is called)."""
+    sweep's folder under ``out`` only once :func:`write_recipes` is called).
+
+    ``data`` is ``--data``: the Kamino root of every variant, as a recipe run's ``--data`` is
+    (listed recipe files are then written out with it, like the axes' variants).
+    """
     path = Path(path)
     raw = read_yaml(path)
     sweep = validate(raw, SweepFile, path)
+    if data is not None:
+        data = data.expanduser().resolve()
+        if not data.is_dir():
+            raise DataError("--data: Kamino root does not exist", data)
     recipes_dir = sweep_folder(out, sweep.name) / "recipes"
     folder = path.resolve().parent
+    listed = [f if f.is_absolute() else (folder / f).resolve() for f in sweep.recipes]
     variants: list[Variant] = []
     try:
+        generated = _grid(sweep, folder, data) if sweep.base is not None else []
+        if data is not None:
+            generated += [_listed(f, data) for f in listed]
+            listed = []
         with tempfile.TemporaryDirectory() as tmp:
-            for name, labels, text in _grid(sweep, folder) if sweep.base is not None else []:
+            for name, labels, text in generated:
                 check = Path(tmp) / f"{name}.yaml"
                 check.write_text(text)
                 recipe, _ = _validated(name, check)
-                data = text.encode()
                 variants.append(
                     Variant(
                         name,
@@ -237,11 +268,10 @@ def load_sweep(path: Path, out: Path) -> SweepPlan:
                         text,
                         recipes_dir / f"{name}.yaml",
                         recipe,
-                        hashlib.sha256(data).hexdigest(),
+                        hashlib.sha256(text.encode()).hexdigest(),
                     )
                 )
-        for listed in sweep.recipes:
-            file = listed if listed.is_absolute() else (folder / listed).resolve()
+        for file in listed:
             recipe, sha = _validated(file.stem, file)
             variants.append(Variant(recipe.name, {}, None, file, recipe, sha))
     except RecipeError as exc:

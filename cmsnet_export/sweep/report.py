@@ -89,6 +89,7 @@ def summarise(
         "folder": str(sweep_folder(out, plan.name)),
         "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
         "constraints": asdict(constraints),
+        "nodes": [{"id": node, "cpus": cpus} for node, cpus in run.cpus.items()],
         "counts": {
             s: sum(v["status"] == s for v in variants)
             for s in ("finished", "skipped", "failed", "interrupted")

@@ -1,19 +1,19 @@
-"""A sweep's variants as Ray tasks: built in parallel, then timed one at a time per node.
+"""A sweep's variants as Ray tasks: built in parallel, each timed alone on the node it was built on.
 
 Each variant runs the pipeline's own phases (:func:`cmsnet_export.pipeline.build`, then
 :func:`~cmsnet_export.pipeline.time_and_write`), so its folder and report are what a plain run
-gives. Building asks Ray for the CPUs of the recipe's ``threads``; timing asks for every CPU of
-the node the variant was built on (pinned there), so Ray starts it only when nothing else of the
-sweep runs on that node and starts nothing else there until it ends: latency is never measured
-beside other work. Every task runs in a fresh worker process (``max_calls=1``), so a report's peak
-RSS is its own and a finished task gives its memory back.
+gives. The driver places every export and build on a node itself (Ray's node affinity), with the
+CPUs of the recipe's ``threads``; a finished build is kept on the shared folder
+(:mod:`.staged`) and timed on its node with every CPU of it, once nothing else of the sweep runs
+there. No build starts on a node while a built variant waits for its timing there; the other
+nodes go on building. Every task runs in a fresh worker process (``max_calls=1``), so a report's
+peak RSS is its own and a finished task gives its memory back.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import shutil
 import socket
 import time
 import traceback
@@ -21,14 +21,13 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import ray
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from ..errors import CmsnetError
 from ..pipeline import (
-    Built,
     Predictors,
     build,
     load_model,
@@ -38,6 +37,7 @@ from ..pipeline import (
 )
 from ..progress import progress_bar
 from ..recipe import load_recipe
+from . import staged
 from .exports import build_export, cached, prefix_key, restorer
 from .plan import SweepPlan, Variant, sweep_folder
 
@@ -87,42 +87,49 @@ def export_task(recipe_path: str, folder: str, built_for: str, log_path: str) ->
         }
 
 
-@ray.remote(max_calls=1, num_returns=2)
+@ray.remote(max_calls=1)
 def build_task(
-    recipe_path: str, staging: str, export: str, final: str, log_path: str
-) -> tuple[dict[str, Any], Built | None]:
+    recipe_path: str, folder: str, export: str, final: str, facts: dict[str, Any], log_path: str
+) -> dict[str, Any]:
     os.environ["CMSNET_QUIET"] = "1"
     started, log = time.time(), _file_log(log_path)
-    workdir = Path(staging)
-    shutil.rmtree(workdir, ignore_errors=True)
-    workdir.mkdir(parents=True)
+    staging = Path(folder)
+    staged.discard(staging)  # what a killed build left
+    staged.work_folder(staging).mkdir(parents=True)
     try:
         recipe, sha = load_recipe(recipe_path)
         resume = resume_folder(Path(final))
-        built, _ = build(recipe, sha, workdir, log, restorer(Path(export), log), resume)
-        return {"ok": True, "phase": _phase("build", started)}, built
+        built, _ = build(
+            recipe, sha, staged.work_folder(staging), log, restorer(Path(export), log), resume
+        )
+        phase = _phase("build", started)
+        staged.save(built, staging, Path(recipe_path), {**facts, "phase": phase})
+        return {"ok": True, "phase": phase}
     except Exception as exc:
-        shutil.rmtree(workdir, ignore_errors=True)
+        staged.discard(staging)
         error = _error(exc, recipe_path, log)
-        return {"ok": False, "error": error, "phase": _phase("build", started)}, None
+        return {"ok": False, "error": error, "phase": _phase("build", started)}
 
 
 @ray.remote(max_calls=1)
-def time_task(built: Built, final: str, log_path: str) -> dict[str, Any]:
+def time_task(folder: str, final: str, log_path: str) -> dict[str, Any]:
+    """Time the build kept in ``folder`` and publish it; a kill (driver gone, Ctrl-C) leaves the
+    build in place for the next run, a failure removes it."""
     os.environ["CMSNET_QUIET"] = "1"
     started, log = time.time(), _file_log(log_path)
     try:
+        built = staged.load(Path(folder))
         predictors = Predictors.of(
             built.recipe, load_model(built.recipe.model).model, built.artifact
         )
         time_and_write(built, predictors, log)
         phase = _phase("timing", started)
         publish(built.workdir, Path(final))
+        staged.discard(Path(folder))
         return {"ok": True, "phase": phase}
     except Exception as exc:
+        staged.discard(Path(folder))
         return {"ok": False, "error": _error(exc, final, log), "phase": _phase("timing", started)}
-    finally:
-        shutil.rmtree(built.workdir, ignore_errors=True)
 
 
 @dataclass
@@ -171,7 +178,7 @@ def default_parallel(plan: SweepPlan, cpus: dict[str, float]) -> int:
 
 
 class SweepRun:
-    """The driver: which task to start next, and what each finished task means."""
+    """The driver: which task to start next and where, and what each finished task means."""
 
     def __init__(self, plan: SweepPlan, out: Path, max_parallel: int | None, log: Log) -> None:
         self.plan, self.out, self.log = plan, out, log
@@ -182,22 +189,25 @@ class SweepRun:
         self.outcomes = {v.name: Outcome(v.name) for v in plan.variants}
         self.exports: dict[str, dict[str, Any]] = {}
         self.waiting: deque[Variant] = deque()
-        self.timing: dict[str, deque[tuple[Variant, Any]]] = {}
+        self.timing: dict[str, deque[Variant]] = {n: deque() for n in self.cpus}
         self.timing_busy: set[str] = set()
-        self.in_flight: dict[Any, tuple[str, Any]] = {}
-        self.staging = self.cache / "staging" / str(os.getpid())
-        for stale in (self.cache / "staging").glob("*"):  # left by a killed sweep
-            if stale.name.isdigit() and not Path(f"/proc/{stale.name}").exists():
-                shutil.rmtree(stale, ignore_errors=True)
+        self.load: dict[str, float] = dict.fromkeys(self.cpus, 0.0)  # CPUs our builds hold
+        self.in_flight: dict[Any, tuple[str, Any, str, float]] = {}  # kind, what, node, CPUs
 
     def _log_path(self, name: str) -> str:
         return str(self.logs / f"{name}.log")
 
+    def _staged(self, name: str) -> Path:
+        return staged.staged_folder(self.cache, name)
+
     def plan_exports(self, todo: list[Variant]) -> None:
-        """Group the variants by the FP32 export they need (each missing one is built once)."""
+        """Group the variants by the FP32 export they need (each missing one is built once); a
+        variant built by an earlier run that was stopped before its timing goes to be timed."""
         for v in todo:
             key = prefix_key(v.recipe)
             self.outcomes[v.name].export = key
+            if self._resume(v, key):
+                continue
             entry = self.exports.setdefault(key, {"key": key, "used_by": [], "status": None})
             entry["used_by"].append(v.name)
             if entry["status"] is None:
@@ -205,55 +215,99 @@ class SweepRun:
                 entry.update(status="cached" if record else "missing", record=record)
             self.waiting.append(v)
 
-    def _start_export(self, v: Variant, entry: dict[str, Any]) -> None:
-        ref = export_task.options(num_cpus=v.recipe.report.latency.threads).remote(
-            str(v.path), str(self.cache / "exports" / entry["key"]), v.name, self._log_path(v.name)
-        )
-        self.in_flight[ref] = ("export", entry["key"])
-        entry["status"] = "building"
+    def _resume(self, v: Variant, key: str) -> bool:
+        """Queue ``v`` for timing if the shared folder holds its build from this recipe and export
+        (on the node it was built on, if that is still in the cluster)."""
+        record = staged.record(self._staged(v.name))
+        if not record or (record.get("recipe_sha256"), record.get("export")) != (v.sha256, key):
+            return False
+        phase = record["phase"]
+        node = phase["node"] if phase["node"] in self.cpus else min(self.cpus, key=self._queued)
+        self.outcomes[v.name].phases.append({**phase, "earlier_run": True})
+        self.outcomes[v.name].status = "waiting for timing"
+        self.timing[node].append(v)
+        self.log(f"{v.name}: built by an earlier run ({phase['host']}); timing it, not rebuilding")
+        return True
+
+    def _queued(self, node: str) -> int:
+        return len(self.timing[node]) + (node in self.timing_busy)
 
     def _builds_running(self) -> int:
-        return sum(kind in ("export", "build") for kind, _ in self.in_flight.values())
+        return sum(kind in ("export", "build") for kind, *_ in self.in_flight.values())
+
+    def _held(self, node: str) -> bool:
+        """A built variant waits for its timing on ``node``, or is being timed there."""
+        return bool(self.timing[node]) or node in self.timing_busy
+
+    def _node_for(self, v: Variant) -> tuple[str, float] | None:
+        """The least loaded node free to build ``v`` now, and the CPUs to ask for there."""
+        if self._builds_running() >= self.max_parallel:
+            return None
+        threads = float(v.recipe.report.latency.threads)
+        free = [
+            (n, min(threads, cpus))  # a node smaller than threads builds alone, oversubscribed
+            for n, cpus in self.cpus.items()
+            if not self._held(n) and self.load[n] + min(threads, cpus) <= cpus
+        ]
+        return min(free, key=lambda f: (self.load[f[0]], f[0]), default=None)
+
+    def _pinned(self, node: str, cpus: float) -> dict[str, Any]:
+        strategy = NodeAffinitySchedulingStrategy(node, soft=False)
+        return {"num_cpus": cpus, "scheduling_strategy": strategy}
+
+    def _start(self, kind: str, v: Variant, entry: dict[str, Any], node: str, cpus: float) -> None:
+        export = str(self.cache / "exports" / entry["key"])
+        if kind == "export":
+            ref = export_task.options(**self._pinned(node, cpus)).remote(
+                str(v.path), export, v.name, self._log_path(v.name)
+            )
+            self.in_flight[ref] = ("export", entry["key"], node, cpus)
+            entry["status"] = "building"
+        else:
+            facts = {"recipe_sha256": v.sha256, "export": entry["key"]}
+            ref = build_task.options(**self._pinned(node, cpus)).remote(
+                str(v.path),
+                str(self._staged(v.name)),
+                export,
+                str(self.out / v.name),
+                facts,
+                self._log_path(v.name),
+            )
+            self.in_flight[ref] = ("build", v, node, cpus)
+            self.outcomes[v.name].status = "building"
+        self.load[node] += cpus
 
     def submit(self) -> None:
-        """Start exports and builds (up to --max-parallel), and one timing per node.
+        """Start exports and builds (up to --max-parallel, each on a node with room), and the
+        timing of a built variant on its node once nothing else of the sweep runs there.
 
-        Nothing new is built while a built variant waits for its timing: Ray hands freed CPUs
-        to queued builds first (in the zoo run the first variant built waited 26 minutes for
-        its timing), so a sweep stopped early would have published almost nothing. On a
-        cluster this holds builds on every node back, not only on the waiting variant's.
+        No build starts on a node while a built variant waits for its timing there: Ray hands
+        freed CPUs to queued builds first (in the zoo run the first variant built waited 26
+        minutes for its timing), so a sweep stopped early would have published almost nothing.
+        Builds go on on the other nodes.
         """
-        hold = any(self.timing.values())
         for _ in range(len(self.waiting)):
             v = self.waiting.popleft()
             entry = self.exports[self.outcomes[v.name].export or ""]
-            busy = hold or self._builds_running() >= self.max_parallel
             if entry["status"] == "failed":
                 self._fail(v.name, f"its FP32 export failed: {entry['error']}")
-            elif entry["status"] == "missing" and not busy:
-                self._start_export(v, entry)
-                self.waiting.append(v)
-            elif entry["status"] in ("missing", "building") or busy:
-                self.waiting.append(v)
-            else:
-                refs = build_task.options(num_cpus=v.recipe.report.latency.threads).remote(
-                    str(v.path),
-                    str(self.staging / v.name),
-                    str(self.cache / "exports" / entry["key"]),
-                    str(self.out / v.name),
-                    self._log_path(v.name),
-                )
-                meta, built = cast(list[Any], refs)  # num_returns=2: a list of two refs
-                self.in_flight[meta] = ("build", (v, built))
-                self.outcomes[v.name].status = "building"
+                continue
+            self.waiting.append(v)
+            if entry["status"] == "building":
+                continue
+            placed = self._node_for(v)
+            if placed is not None:
+                kind = "export" if entry["status"] == "missing" else "build"
+                self._start(kind, v, entry, *placed)
+                if kind == "build":
+                    self.waiting.pop()
         for node, queue in self.timing.items():
-            if queue and node not in self.timing_busy:
-                v, built = queue.popleft()
-                ref = time_task.options(
-                    num_cpus=self.cpus.get(node, 1.0),
-                    scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False),
-                ).remote(built, str(self.out / v.name), self._log_path(v.name))
-                self.in_flight[ref] = ("timing", (v, node))
+            if queue and node not in self.timing_busy and not self.load[node]:
+                v = queue.popleft()
+                ref = time_task.options(**self._pinned(node, self.cpus[node])).remote(
+                    str(self._staged(v.name)), str(self.out / v.name), self._log_path(v.name)
+                )
+                self.in_flight[ref] = ("timing", v, node, 0.0)
                 self.timing_busy.add(node)
                 self.outcomes[v.name].status = "timing"
 
@@ -262,28 +316,26 @@ class SweepRun:
         self.log(f"[red]{name} failed[/red]: {error}")
 
     def finished(self, ref: Any, result: dict[str, Any]) -> None:
-        kind, what = self.in_flight.pop(ref)
+        kind, what, node, cpus = self.in_flight.pop(ref)
+        self.load[node] -= cpus
+        if kind == "timing":
+            self.timing_busy.discard(node)
         if kind == "export":
             entry = self.exports[what]
             entry.update(status="built" if result["ok"] else "failed", error=result.get("error"))
             entry.update(record=result.get("record"), phase=result.get("phase"))
             return
-        v, extra = what
-        outcome = self.outcomes[v.name]
+        outcome = self.outcomes[what.name]
         if result.get("phase"):  # a failed task's too: the report shows when it held the node
             outcome.phases.append(result["phase"])
         if not result["ok"]:
-            self.timing_busy.discard(extra if kind == "timing" else "")
-            self._fail(v.name, result["error"])
-            return
-        if kind == "build":
-            node = result["phase"]["node"]
-            self.timing.setdefault(node, deque()).append((v, extra))
+            self._fail(what.name, result["error"])
+        elif kind == "build":
+            self.timing[node].append(what)
             outcome.status = "waiting for timing"
         else:
-            self.timing_busy.discard(extra)
             outcome.status = "finished"
-            self.log(f"[green]{v.name} finished[/green] ({self.out / v.name})")
+            self.log(f"[green]{what.name} finished[/green] ({self.out / what.name})")
 
     def loop(self) -> None:
         """Run until every variant is finished or failed, with a done/running/failed display."""
@@ -301,7 +353,7 @@ class SweepRun:
                     result = {"ok": False, "error": f"Ray: {type(exc).__name__}: {exc}"}
                 self.finished(ready[0], result)
                 counts = {s: sum(o.status == s for o in todo) for s in ("finished", "failed")}
-                running = sum(kind != "export" for kind, _ in self.in_flight.values())
+                running = sum(kind != "export" for kind, *_ in self.in_flight.values())
                 bar.update(
                     task,
                     completed=sum(counts.values()),
@@ -310,6 +362,7 @@ class SweepRun:
                 )
 
     def interrupt(self) -> None:
+        """Cancel what runs; a variant built but not yet timed stays on the shared folder."""
         for ref in list(self.in_flight):
             ray.cancel(ref, force=True)
         for outcome in self.outcomes.values():
@@ -329,6 +382,7 @@ def run_variants(
         for v in plan.variants:
             if finished_before(v, out / v.name):
                 run.outcomes[v.name].status = "skipped"
+                staged.discard(run._staged(v.name))  # published by a run killed just after
                 log(f"{v.name}: finished before from the same recipe (sha256 {v.sha256[:12]}…)")
             else:
                 (run.logs / f"{v.name}.log").unlink(missing_ok=True)
