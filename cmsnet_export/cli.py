@@ -85,6 +85,9 @@ def sweep(
         Path, typer.Argument(help="sweep YAML (a base recipe + axes, or recipes)")
     ],
     address: Annotated[str | None, typer.Option(help="Ray cluster: auto | ray://host:port")] = None,
+    data: Annotated[
+        Path | None, typer.Option(help="Kamino root of every variant (overrides the recipes)")
+    ] = None,
     out: Annotated[Path | None, typer.Option(help="output folder (default ./artifacts)")] = None,
     max_parallel: Annotated[int | None, typer.Option("--max-parallel", min=1)] = None,
     min_fps: Annotated[float | None, typer.Option("--min-fps")] = None,
@@ -97,7 +100,9 @@ def sweep(
     from .sweep import run_sweep, summary_lines
 
     constraints = Constraints(min_fps, max_miou_drop, max_condition_drop)
-    result = run_sweep(sweep_file, out, address, max_parallel, constraints, allow_mixed, say)
+    result = run_sweep(
+        sweep_file, out, address, max_parallel, constraints, allow_mixed, say, data=data
+    )
     for line in summary_lines(result):
         say(line)
     if result["counts"]["failed"]:
