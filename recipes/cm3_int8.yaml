@@ -25,4 +25,6 @@ steps:
       # the overall 0.3 pp and the 99.5 % agreement stay
       accuracy: {split: val, max_miou_drop: 0.3, max_condition_drop: 1.5, min_pixel_agreement: 0.995, max_excluded: 60, batch: 6}
 report:
-  latency: {iterations: 500, iterations_batched: 100, warmup: 20, batches: [1, 4], threads: 2}
+  # timing stops once the speedup's 95 % interval is within ±3 % (docs/timing.md), at most 500
+  # runs of each; `stop: null` times exactly 500 as the thesis did; batches: [1, 4] adds batch 4
+  latency: {iterations: 500, stop: {ci: 0.95, rel_halfwidth: 0.03, min_runs: 30}, warmup: 20, batches: [1], threads: 2}
