@@ -31,7 +31,9 @@ def _slow_recipe(tmp_path: Path, checkpoint: Path, data: Path, name: str = "slow
     """A recipe whose timing phase runs for minutes, in its own folder (same output name)."""
     (tmp_path / "slow-recipes").mkdir(exist_ok=True)
     recipe = write_recipe(tmp_path / "slow-recipes" / f"{name}.yaml", checkpoint, data, EXACT)
-    recipe.write_text(recipe.read_text().replace("iterations: 3", "iterations: 100000"))
+    # a fixed count: the stop rule would end a tiny network's timing within a second
+    slow = "iterations: 100000, stop: null"
+    recipe.write_text(recipe.read_text().replace("iterations: 3", slow))
     return recipe
 
 

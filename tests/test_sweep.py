@@ -281,3 +281,47 @@ def test_data_applies_to_listed_recipes_and_is_checked(setup: dict[str, Path]) -
     assert code == 2 and err.count("\n") == 1
     assert "--data: Kamino root does not exist" in err and str(setup["base"] / "missing") in err
     assert not out.exists()
+
+
+def test_a_staged_build_reads_back_as_it_was_kept(setup: dict[str, Path], tmp_path: Path) -> None:
+    """What a killed driver leaves for the next one: the build's report, frames and labels, and
+    its folder as the build left it (a report a killed timing half-wrote is not part of it)."""
+    import numpy as np
+
+    from cmsnet_export.pipeline import Built
+    from cmsnet_export.recipe import load_recipe
+    from cmsnet_export.sweep import staged
+
+    recipe_path = tmp_path / "r.yaml"
+    recipe_path.write_text(
+        f"name: r\nmodel: {{checkpoint: {setup['checkpoint']}}}\nsteps:\n  - export: {{}}\n"
+    )
+    recipe, sha = load_recipe(recipe_path)
+    folder = staged.staged_folder(tmp_path / ".sweep", "r")
+    work = staged.work_folder(folder)
+    work.mkdir(parents=True)
+    (work / "model.onnx").write_bytes(b"onnx")
+    rng = np.random.default_rng(0)
+    labels = rng.integers(0, 5, (2, 6, 8), dtype=np.uint8)
+    built = Built(
+        recipe, work, work / "model.onnx", {"name": "r", "notes": ["n"]},
+        {"reference": list(labels), "artifact": list(labels[::-1])},
+        rng.integers(0, 256, (2, 6, 8, 3), dtype=np.uint8), labels, 12.5, 300.0,
+    )  # fmt: skip
+    assert staged.record(folder) is None  # not finished until its record is written
+    staged.save(built, folder, recipe_path, {"recipe_sha256": sha, "export": "key"})
+    (work / "report.md").write_text("half")
+    back = staged.load(folder)
+    assert (staged.record(folder) or {}).get("export") == "key"
+    assert back.report == built.report and back.artifact == built.artifact
+    assert (back.seconds, back.peak_rss_mb) == (12.5, 300.0)
+    assert np.array_equal(back.images, built.images) and np.array_equal(back.labels, labels)
+    assert all(
+        np.array_equal(a, b)
+        for n in ("reference", "artifact")
+        for a, b in zip(back.predictions[n], built.predictions[n], strict=True)
+    )
+    assert sorted(p.name for p in work.iterdir()) == ["model.onnx"]
+    recipe_path.write_text(recipe_path.read_text() + "seed: 1\n")
+    with pytest.raises(ValueError, match="changed since it was built"):
+        staged.load(folder)

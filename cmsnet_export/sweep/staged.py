@@ -51,6 +51,7 @@ def save(built: Built, folder: Path, recipe_path: Path, facts: dict[str, Any]) -
         "seconds": built.seconds,
         "peak_rss_mb": built.peak_rss_mb,
         "predicted": sorted(n for n, p in built.predictions.items() if p),
+        "files": sorted(f.name for f in built.workdir.iterdir()),
     }
     tmp = folder / f".{RECORD}.tmp"
     tmp.write_text(json.dumps(record), encoding="utf-8")
@@ -79,6 +80,8 @@ def load(folder: Path) -> Built:
         predictions = {n: list(arrays[f"predictions_{n}"]) for n in data["predicted"]}
         images, labels = arrays["images"], arrays["labels"]
     work = work_folder(folder)
+    for stray in {p.name for p in work.iterdir()} - set(data["files"]):
+        (work / stray).unlink()  # a report half-written by a timing that was killed
     return Built(
         recipe,
         work,
