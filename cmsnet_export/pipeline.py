@@ -521,7 +521,17 @@ def measure_latency(built: Built, predictors: Predictors, log: Log) -> None:
     """
     report, lat = built.report, built.recipe.report.latency
     ref_predictor, art_predictor = predictors.reference, predictors.artifact
-    log("timing reference and artefact (interleaved)")
+    rule = lat.stop
+    log(
+        "timing reference and artefact (interleaved), "
+        + (
+            f"until the speedup's {100 * rule.ci:g} % interval is within "
+            f"±{100 * rule.rel_halfwidth:g} % "
+            f"(at most {lat.iterations} runs of each)"
+            if rule
+            else f"{lat.iterations} runs of each"
+        )
+    )
     report["latency"] = {"artifact": {}, "reference": {}, "speedup": {}}
     for batch in lat.batches:
         if isinstance(art_predictor.batch_dim, int) and art_predictor.batch_dim != batch:
