@@ -122,6 +122,7 @@ def test_a_killed_driver_resumes_without_rebuilding(runs: dict) -> None:
         assert onnx.stat().st_mtime_ns == kept["mtime"]  # the very file the first driver built
         assert json.loads((out / name / "report.json").read_text())["latency"]["artifact"]
     assert not list((out / ".sweep" / "built").glob("*"))
+    assert "(earlier run)" in (out / "sweep-two-nodes" / "sweep.md").read_text()
 
 
 def test_variants_are_built_on_both_nodes(runs: dict) -> None:

@@ -112,18 +112,24 @@ def status_rows(summary: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
         "FP32 export",
         "build (UTC)",
         "timing (UTC)",
-        "timed on",
+        "built and timed on",
         "error",
     ]
     rows = []
     for v in summary["variants"]:
         phases = {p["phase"]: p for p in v["phases"]}
         spans = [
-            f"{_clock(p['start'])}–{_clock(p['end'])}" if (p := phases.get(k)) else "–"
+            f"{_clock(p['start'])}–{_clock(p['end'])}"
+            + (" (earlier run)" if p.get("earlier_run") else "")
+            if (p := phases.get(k))
+            else "–"
             for k in ("build", "timing")
         ]
-        timed = phases.get("timing", {}).get("host", "–")
-        rows.append([v["name"], v["status"], v["export"] or "–", *spans, timed, v["error"] or ""])
+        nodes = [f"{p['host']} (node {p['node'][:8]})" for p in phases.values()]
+        where = " → ".join(dict.fromkeys(nodes))  # once when timed where it was built
+        rows.append(
+            [v["name"], v["status"], v["export"] or "–", *spans, where or "–", v["error"] or ""]
+        )
     return header, rows
 
 
