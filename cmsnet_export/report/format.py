@@ -90,6 +90,12 @@ def speedup_interval(latency: Mapping[str, Any], batch: str = "1") -> str:
     return f"[{num(interval[0])}, {num(interval[1])}]" if interval else ""
 
 
+def speedup_text(report: Mapping[str, Any]) -> str:
+    """The headline's speedup, with its interval where the report has one: "×3.96 [3.90, 4.02]"."""
+    interval = speedup_interval(report.get("latency") or {})
+    return f"×{num(report.get('speedup'))}" + (f" {interval}" if interval else "")
+
+
 def timing_lines(latency: Mapping[str, Any]) -> list[str]:
     """Per batch: the speedup with its interval, the runs timed and why timing stopped."""
     lines = []

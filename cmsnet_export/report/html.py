@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from . import plots
-from .format import compare_table_rows, gmacs, mib, num, pct, speedup_interval, timing_lines
+from .format import compare_table_rows, gmacs, mib, num, pct, speedup_text, timing_lines
 from .markdown import budget_table, float_nodes, frame_lists
 
 CSS = """
@@ -115,8 +115,7 @@ def headline_html(report: Mapping[str, Any]) -> str:
         f"(reference {esc(pct(acc['reference'].get('miou')))} % → artefact "
         f"{esc(pct(acc['artifact'].get('miou')))} %), pixel agreement "
         f"{esc(pct(acc.get('pixel_agreement'), 3))} %, "
-        f"<strong>speedup ×{esc(num(report.get('speedup')))}</strong> "
-        f"{esc(speedup_interval(lat))} at batch 1 "
+        f"<strong>speedup {esc(speedup_text(report))}</strong> at batch 1 "
         f"({esc(num(art1.get('fps'), '.1f'))} FPS vs {esc(num(ref1.get('fps'), '.1f'))} FPS "
         f"reference), {gmacs(macs)} GMACs, {model.get('params_keras', 0):,} params (Keras count), "
         f"{mib(report.get('artifact_bytes', 0))} MiB."

@@ -7,7 +7,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from .format import compare_table_rows, gmacs, mib, num, pct, speedup_interval, timing_lines
+from .format import compare_table_rows, gmacs, mib, num, pct, speedup_text, timing_lines
 
 
 def table(header: list[str], rows: list[list[str]]) -> str:
@@ -115,7 +115,7 @@ def _headline(report: dict[str, Any]) -> list[str]:
         f"**mIoU drop {num(acc['miou_drop_pp'])} pp** "
         f"(reference {pct(acc['reference']['miou'])} % → artefact {pct(acc['artifact']['miou'])} %), "
         f"pixel agreement {pct(acc['pixel_agreement'], 3)} %, "
-        f"**speedup ×{num(report['speedup'])}** {speedup_interval(lat)} at batch 1 "
+        f"**speedup {speedup_text(report)}** at batch 1 "
         f"({num(art1.get('fps'), '.1f')} FPS vs {num(ref1.get('fps'), '.1f')} FPS reference), "
         f"{gmacs(model['macs_artifact_onnx'])} GMACs, {model['params_keras']:,} params (Keras count), "
         f"{mib(report['artifact_bytes'])} MiB.",
