@@ -11,7 +11,7 @@ rule (the default rule if the report has none). In one process, each round times
 and the artefact interleaved twice, once under the rule (at most --iterations runs) and once
 for exactly --iterations runs, alternating which goes first; same input (one random camera-like
 frame: timing does not depend on the pixels), same threads. Prints a Markdown table: each run's
-speedup (median of block ratios, with its interval, and the thesis's ratio of means), its runs
+speedup (ratio of medians, with its interval, and the thesis's ratio of means), its runs
 and seconds, and each rule run's distance from the fixed runs.
 """
 
@@ -96,7 +96,7 @@ def main() -> None:
         f"{rule.min_runs} runs, at most {args.iterations}\n"
     )
     print(
-        "| round | timing | runs | seconds | speedup (median of block ratios) | interval "
+        "| round | timing | runs | seconds | speedup (ratio of medians) | interval "
         "| ratio of means | vs the fixed runs' mean |"
     )
     print("|---|---|---|---|---|---|---|---|")

@@ -17,7 +17,6 @@ import datetime as dt
 import functools
 import hashlib
 import json
-import math
 import os
 import platform
 import subprocess
@@ -327,24 +326,25 @@ def time_runs(run: Callable[[Any], object], x: Any, iterations: int, warmup: int
 
 @dataclass(frozen=True)
 class StopRule:
-    """Stop timing once the median's ``ci`` interval lies within ±``rel_halfwidth`` of it.
+    """Stop timing once the estimate's ``ci`` interval lies within ±``rel_halfwidth`` of it.
 
-    Runs are timed in blocks (:data:`BLOCK` runs of each runtime, alternating which goes first);
-    each block gives one value: its median time alone, or, timing a reference and an artefact
-    together, the ratio of their block medians (their speedup in that block). What is estimated
-    is the median of those block values, with the distribution-free interval for a median
-    (:func:`median_interval`): it assumes only that blocks are independent draws with a common
-    median, not that times are normal, and it is robust to what this machine does to single
-    runs (a stalled run moves one block median a little, never the interval's ends by much).
-    Within a block the two runtimes see the same load, so the ratio cancels the drift that a
-    pooled ratio of means would carry; the block, not the run, is the independent unit.
-    The rule is checked after every block from ``min_runs`` runs of each on: stopping when an
-    interval is narrow enough is a fixed-width sequential interval (Chow and Robbins, 1965; for
-    the sign-test interval of a median, Geertsema, 1970), whose coverage tends to the nominal
-    one as the width shrinks; the width depends on the spread, not on where the estimate lies,
-    so stopping does not pick a lucky value (simulated, 5 % noise per run: the interval it
-    stopped at held the true ratio in 93.8 % of 400 runs at the default 95 %, ±3 %).
-    ``min_runs`` is raised, if need be, to the blocks the interval needs at all (6 at 95 %).
+    Runs are timed in blocks (:data:`BLOCK` runs of each runtime, alternating which goes first).
+    The estimate is the median time of a lone runtime, or, timing a reference and an artefact
+    together, the ratio of their medians (the speedup): medians, because latencies are skewed
+    and this machine stalls single runs, which a mean would carry. Its interval is a percentile
+    bootstrap over blocks (:func:`block_bootstrap`): whole blocks are resampled, each with both
+    runtimes' runs, so the interval reflects the drift the two share within a block (interleaving
+    keeps that drift out of the ratio itself: both runtimes see the same mixture of loads), and
+    the block, not the run, is the independent unit. It is the more efficient of the two sound
+    choices: simulated (5 % noise per run, ±3 %), the distribution-free interval for the median
+    of the per-block ratios (exact coverage, no resampling) needed 80 runs of each in the median
+    to stop, this one 35 (50 once held to :data:`MIN_BLOCKS`).
+    The rule is checked after every block from ``min_runs`` runs of each on (raised to
+    :data:`MIN_BLOCKS` blocks): stopping when an interval is narrow enough is a fixed-width
+    sequential interval (Chow and Robbins, 1965), whose coverage tends to the nominal one as the
+    width shrinks; the width depends on the spread, not on where the estimate lies, so stopping
+    does not pick a lucky value. At the default rule the interval it stopped at held the true
+    ratio in 92 % of simulated runs, for a nominal 95 % (:data:`MIN_BLOCKS`).
     """
 
     #: the recipe schema (pydantic) validates this dataclass as it is, unknown keys refused
@@ -352,7 +352,7 @@ class StopRule:
 
     ci: float = 0.95
     rel_halfwidth: float = 0.03
-    min_runs: int = 30
+    min_runs: int = 50
 
     def __post_init__(self) -> None:
         if not 0.5 < self.ci < 1:
@@ -365,38 +365,44 @@ class StopRule:
             raise ValueError(f"min_runs must be at least 1, got {self.min_runs}")
 
 
-#: Timed runs of each runtime per block: the unit the stop rule counts as independent. Small
-#: enough that 30 runs give the 6 blocks a 95 % median interval needs, large enough that one
-#: stalled run does not decide a block's median.
+#: Timed runs of each runtime per block: the unit the bootstrap resamples. Short, so that both
+#: runtimes of a block see about the same machine; long enough that one lead run per block (see
+#: :func:`time_blocks`) costs little.
 BLOCK = 5
+#: Fewer blocks give no interval, and the rule waits for this many: over few blocks a bootstrap
+#: interval is too narrow (simulated at the default rule, 5 % noise per run, the interval it
+#: stopped at held the true ratio in 89.7 % of 300 runs from 6 blocks on, 91.3 % from 8, 92.3 %
+#: from 10, for a nominal 95 %).
+MIN_BLOCKS = 10
+#: Bootstrap resamples per interval (a few to a hundred milliseconds here, once per block).
+RESAMPLES = 1000
 #: The confidence of the interval reported when no stop rule is used (a fixed count).
 REPORTED_CI = 0.95
 
 
-def median_interval(values: Sequence[float], ci: float) -> tuple[float, float, float] | None:
-    """The order-statistic interval for the median of ``values``: (low, high, coverage).
+def block_bootstrap(
+    blocks: Sequence[np.ndarray], ci: float, resamples: int = RESAMPLES, seed: int = 0
+) -> list[tuple[float, float]] | None:
+    """Percentile intervals of the median (one runtime) or of the first runtime's median over
+    each other's (several), resampling whole blocks: ``blocks[i]`` is runtime i's blocks × runs
+    array (a short last block padded with NaN). None with fewer than :data:`MIN_BLOCKS` blocks.
+    Seeded: the same runs give the same interval."""
+    n = len(blocks[0])
+    if n < MIN_BLOCKS:
+        return None
+    pick = np.random.default_rng(seed).integers(0, n, (resamples, n))
+    median = np.nanmedian if any(np.isnan(b).any() for b in blocks) else np.median
+    medians = [median(b[pick].reshape(resamples, -1), axis=1) for b in blocks]
+    alpha = 100 * (1 - ci) / 2
+    return [
+        (float(np.percentile(q, alpha)), float(np.percentile(q, 100 - alpha)))
+        for q in _quantities(medians)
+    ]
 
-    For n independent draws the interval between the k-th smallest and the k-th largest holds
-    the true median with probability 1 − 2·P(Binomial(n, ½) ≤ k − 1), whatever the distribution;
-    k is the largest that keeps that coverage (returned, exact) at least ``ci``. None when even
-    the full range [min, max] covers less (fewer than 6 values at 95 %).
-    """
-    n = len(values)
-    ordered = sorted(values)
-    below = 0.0  # P(Binomial(n, 1/2) <= k - 1)
-    best = None
-    for k in range(1, (n + 1) // 2 + 1):
-        below += math.comb(n, k - 1) / 2**n
-        coverage = 1 - 2 * below
-        if coverage < ci:
-            break
-        best = (ordered[k - 1], ordered[n - k], coverage)
-    return best
 
-
-def blocks_needed(ci: float) -> int:
-    """The fewest blocks whose [min, max] covers the median with probability ``ci``."""
-    return max(1, math.ceil(math.log2(2 / (1 - ci))))
+def _quantities(medians: Sequence[Any]) -> list[Any]:
+    """What is estimated from the runtimes' medians: the lone one, or the first over each other."""
+    return [medians[0]] if len(medians) == 1 else [medians[0] / m for m in medians[1:]]
 
 
 def time_blocks(
@@ -408,68 +414,71 @@ def time_blocks(
 ) -> tuple[list[list[float]], list[dict[str, Any]]]:
     """Time each of ``runs`` in alternating blocks until ``stop`` holds or ``iterations`` runs.
 
-    Returns the milliseconds of each run of each, and one record per estimated value: the
-    median block time for a lone runtime, else the median block ratio of the first runtime to
-    each other (its speedup), with its interval, the rule and the runs it took
-    (:class:`StopRule` says why these statistics). With several runtimes each block is led by
-    one untimed run: alternating run by run would let one runtime's thread pool, still spinning
-    after its last call, steal cores from the other (seen here: ONNX Runtime 45 → 58 ms right
-    after a PyTorch call). ``on_block(runs)`` is called after every block (progress bars).
+    Returns the milliseconds of each run of each, and one record per estimate: the median time
+    of a lone runtime, else the first runtime's median over each other's (its speedup), with its
+    interval, the rule and the runs it took (:class:`StopRule` says why these statistics). With
+    several runtimes each block is led by one untimed run: alternating run by run would let one
+    runtime's thread pool, still spinning after its last call, steal cores from the other (seen
+    here: ONNX Runtime 45 → 58 ms right after a PyTorch call). ``on_block(runs)`` is called after
+    every block (progress bars).
     """
     for _ in range(warmup):
         for run in runs:
             run()
     samples: list[list[float]] = [[] for _ in runs]
-    values: list[list[float]] = [[] for _ in runs[1:]] if len(runs) > 1 else [[]]
-    least = max(stop.min_runs, BLOCK * blocks_needed(stop.ci)) if stop else iterations
+    least = max(stop.min_runs, BLOCK * MIN_BLOCKS) if stop else iterations
     ci = stop.ci if stop else REPORTED_CI
     stopped = False
     while len(samples[0]) < iterations and not stopped:
         count = min(BLOCK, iterations - len(samples[0]))
         order = list(range(len(runs)))
-        for i in order if len(values[0]) % 2 == 0 else order[::-1]:
+        for i in order if (len(samples[0]) // BLOCK) % 2 == 0 else order[::-1]:
             if len(runs) > 1:
                 runs[i]()  # untimed: lets the other runtime's threads go quiet
             for _ in range(count):
                 start = time.perf_counter()
                 runs[i]()
                 samples[i].append((time.perf_counter() - start) * 1000)
-        medians = [float(np.median(s[-count:])) for s in samples]
-        for j, series in enumerate(values):
-            series.append(medians[0] / medians[j + 1] if len(runs) > 1 else medians[0])
         if on_block is not None:
             on_block(count)
         if stop is not None and len(samples[0]) >= least:
-            stopped = all(_within(series, ci, stop.rel_halfwidth) for series in values)
+            stopped = all(
+                interval is not None
+                and max(x - interval[0], interval[1] - x) <= stop.rel_halfwidth * x
+                for x, interval in _estimates(samples, ci)
+            )
     record = {
         "rule": asdict(stop) if stop else None,
         "block": BLOCK,
+        "blocks": -(-len(samples[0]) // BLOCK),
         "runs": len(samples[0]),
         "max_runs": iterations,
         "stopped_by": "interval" if stopped else "count",
+        "confidence": ci,
+        "resamples": RESAMPLES,
     }
-    statistic = "median of block ratios" if len(runs) > 1 else "median of block medians (ms)"
+    statistic = "ratio of medians" if len(runs) > 1 else "median (ms)"
     return samples, [
-        {"statistic": statistic, **_estimate(series, ci), **record} for series in values
+        {"statistic": statistic, "estimate": x, "interval": list(interval) if interval else None}
+        | record
+        for x, interval in _estimates(samples, ci)
     ]
 
 
-def _estimate(series: Sequence[float], ci: float) -> dict[str, Any]:
-    interval = median_interval(series, ci)
-    return {
-        "estimate": float(np.median(series)),
-        "interval": [interval[0], interval[1]] if interval else None,
-        "confidence": round(interval[2], 4) if interval else None,
-        "blocks": len(series),
-    }
+def _estimates(
+    samples: Sequence[Sequence[float]], ci: float
+) -> list[tuple[float, tuple[float, float] | None]]:
+    """Each estimate and its interval (None: too few blocks) from the runs so far."""
+    intervals = block_bootstrap([_as_blocks(s) for s in samples], ci)
+    points = _quantities([float(np.median(s)) for s in samples])
+    return [(x, intervals[i] if intervals else None) for i, x in enumerate(points)]
 
 
-def _within(series: Sequence[float], ci: float, rel_halfwidth: float) -> bool:
-    interval = median_interval(series, ci)
-    if interval is None:
-        return False
-    middle = float(np.median(series))
-    return max(middle - interval[0], interval[1] - middle) <= rel_halfwidth * middle
+def _as_blocks(runs: Sequence[float]) -> np.ndarray:
+    """Runs as a blocks × :data:`BLOCK` array, a short last block padded with NaN."""
+    padded = np.full(-(-len(runs) // BLOCK) * BLOCK, np.nan)
+    padded[: len(runs)] = runs
+    return padded.reshape(-1, BLOCK)
 
 
 def bench(
@@ -625,10 +634,7 @@ def _stop_text(timing: dict[str, Any] | None) -> str:
     interval = timing["interval"]
     spread = f" [{interval[0]:.2f}, {interval[1]:.2f}]" if interval else ""
     why = {"interval": "stopped: interval within the rule", "count": "the full count"}
-    return (
-        f"; median of block medians {timing['estimate']:.2f} ms{spread}, "
-        f"{why[timing['stopped_by']]}"
-    )
+    return f"; median {timing['estimate']:.2f} ms{spread}, {why[timing['stopped_by']]}"
 
 
 def stop_rule(ci: float, rel_halfwidth: float, min_runs: int, enabled: bool) -> StopRule | None:

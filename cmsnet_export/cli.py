@@ -317,7 +317,7 @@ def bench(
     stop_halfwidth: Annotated[
         float, typer.Option(help="stop rule: once the interval is within ± this of the median")
     ] = 0.03,
-    min_runs: Annotated[int, typer.Option(help="stop rule: at least this many runs")] = 30,
+    min_runs: Annotated[int, typer.Option(help="stop rule: at least this many runs")] = 50,
     no_stop: Annotated[
         bool, typer.Option("--no-stop", help="time exactly --iterations runs")
     ] = False,

@@ -27,4 +27,4 @@ steps:
 report:
   # timing stops once the speedup's 95 % interval is within ±3 % (docs/timing.md), at most 500
   # runs of each; `stop: null` times exactly 500 as the thesis did; batches: [1, 4] adds batch 4
-  latency: {iterations: 500, stop: {ci: 0.95, rel_halfwidth: 0.03, min_runs: 30}, warmup: 20, batches: [1], threads: 2}
+  latency: {iterations: 500, stop: {ci: 0.95, rel_halfwidth: 0.03, min_runs: 50}, warmup: 20, batches: [1], threads: 2}

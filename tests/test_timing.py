@@ -14,7 +14,7 @@ import pytest
 from conftest import write_recipe
 
 from cmsnet_export import bench
-from cmsnet_export.bench import BLOCK, StopRule, median_interval, time_blocks
+from cmsnet_export.bench import BLOCK, MIN_BLOCKS, StopRule, block_bootstrap, time_blocks
 from cmsnet_export.cli import main
 from cmsnet_export.errors import CmsnetError
 
@@ -53,12 +53,12 @@ def test_timing_stops_once_the_speedup_interval_is_tight(clock: Clock) -> None:
     runs = [clock.runtime(40, 0.05, 1), clock.runtime(10, 0.05, 2)]
     samples, (record,) = time_blocks(runs, iterations=500, warmup=2, stop=rule)
     assert record["stopped_by"] == "interval"
-    assert 30 <= record["runs"] < 500 and record["runs"] % BLOCK == 0
+    assert BLOCK * MIN_BLOCKS <= record["runs"] < 500 and record["runs"] % BLOCK == 0
     assert len(samples[0]) == len(samples[1]) == record["runs"]
     low, high = record["interval"]
     assert low <= 4.0 <= high and record["estimate"] == pytest.approx(4.0, rel=0.03)
     assert max(record["estimate"] - low, high - record["estimate"]) <= 0.03 * record["estimate"]
-    assert record["confidence"] >= 0.95 and record["blocks"] == record["runs"] // BLOCK
+    assert record["confidence"] == 0.95 and record["blocks"] == record["runs"] // BLOCK
     assert record["rule"] == {"ci": 0.95, "rel_halfwidth": 0.03, "min_runs": 30}
     # the same draws capped one block earlier: the rule had not held yet (it stops at the first
     # block where it holds)
@@ -87,7 +87,7 @@ def test_without_a_rule_the_count_is_exact_and_the_interval_reported(clock: Cloc
     assert len(samples[0]) == len(samples[1]) == 103  # a last, shorter block
     assert record["rule"] is None and record["stopped_by"] == "count" and record["runs"] == 103
     assert record["interval"][0] <= record["estimate"] <= record["interval"][1]
-    assert record["confidence"] >= 0.95
+    assert record["confidence"] == 0.95 and record["blocks"] == 21
 
 
 def test_shared_drift_leaves_the_speedup_where_it_is(clock: Clock) -> None:
@@ -101,33 +101,34 @@ def test_shared_drift_leaves_the_speedup_where_it_is(clock: Clock) -> None:
 def test_a_lone_runtime_stops_on_its_median_time(clock: Clock) -> None:
     (samples,), (record,) = time_blocks([clock.runtime(25, 0.03, 3)], 500, 0, StopRule())
     assert record["stopped_by"] == "interval" and len(samples) == record["runs"] < 500
-    assert record["statistic"].startswith("median of block medians")
+    assert record["statistic"] == "median (ms)"
     assert record["estimate"] == pytest.approx(25, rel=0.03)
 
 
-def test_the_median_interval_covers_as_it_says() -> None:
+def test_the_block_bootstrap_covers_as_it_says() -> None:
+    """At a fixed count (12 blocks), on skewed times with a true ratio of 4, the 95 % interval
+    holds 4 about 95 % of the time; too few blocks give none."""
     rng = np.random.default_rng(0)
-    for n in (6, 12, 31):
-        hits = 0
-        for _ in range(3000):
-            draws = rng.lognormal(0.0, 0.4, n)  # skewed, as latencies are; true median 1
-            low, high, coverage = median_interval(draws, 0.95)
-            hits += low <= 1.0 <= high
-        assert coverage >= 0.95 and hits / 3000 >= 0.94
-    assert median_interval([1.0, 2.0, 3.0, 4.0, 5.0], 0.95) is None  # 5 values: 93.75 % at best
+    hits = 0
+    for _ in range(300):
+        ref, art = (ms * rng.lognormal(0.0, 0.3, (12, BLOCK)) for ms in (40, 10))
+        ((low, high),) = block_bootstrap([ref, art], 0.95) or [(0.0, 0.0)]
+        hits += low <= 4.0 <= high
+    assert 0.9 <= hits / 300 <= 0.99
+    assert block_bootstrap([np.ones((5, BLOCK)), np.ones((5, BLOCK))], 0.95) is None
 
 
 def test_the_interval_where_timing_stopped_still_covers(clock: Clock) -> None:
-    """Stopping once the interval is narrow (not at a fixed count) keeps it honest: over 200
-    seeded runs of the default rule the interval it stopped at holds the true speedup (4) in
-    about 94 % (measured 93.75 % over 400), near the nominal 95 %."""
+    """Stopping once the interval is narrow (not at a fixed count) keeps it about honest: over
+    200 seeded runs of the default rule the interval it stopped at holds the true speedup (4) in
+    about 92 % (bench.MIN_BLOCKS), for a nominal 95 %."""
     hits = 0
     for seed in range(200):
         runs = [clock.runtime(40, 0.05, 2 * seed), clock.runtime(10, 0.05, 2 * seed + 1)]
         _, (record,) = time_blocks(runs, 500, 0, StopRule())
         assert record["stopped_by"] == "interval"
         hits += record["interval"][0] <= 4.0 <= record["interval"][1]
-    assert hits / 200 >= 0.9
+    assert hits / 200 >= 0.88
 
 
 def test_a_bad_rule_is_refused() -> None:
@@ -154,8 +155,8 @@ def test_the_report_says_how_timing_stopped(
     folder = tmp_path / "out" / "timed"
     report = json.loads((folder / "report.json").read_text())
     record = report["latency"]["speedup"]["1"]
-    # ±50 % holds about as soon as there are enough blocks: 10 runs, but 5 blocks for 90 %
-    assert record["stopped_by"] == "interval" and 25 <= record["runs"] < 200
+    # ±50 % holds about as soon as there are enough blocks: at least 10 runs, but 10 blocks
+    assert record["stopped_by"] == "interval" and BLOCK * MIN_BLOCKS <= record["runs"] < 200
     assert record["rule"] == {"ci": 0.9, "rel_halfwidth": 0.5, "min_runs": 10}
     assert report["latency"]["artifact"]["1"]["iterations"] == record["runs"]
     assert report["speedup"] == record["estimate"]
@@ -182,7 +183,7 @@ def test_bench_stops_and_says_so(tiny_checkpoint: Path, tiny_data: Path, tmp_pat
     result = json.loads(out.read_text())
     timing = result["latency"]["1"]["timing"]
     assert result["stop"] == {"ci": 0.95, "rel_halfwidth": 0.5, "min_runs": 10}
-    assert timing["stopped_by"] == "interval" and 30 <= timing["runs"] < 400  # 6 blocks: 95 %
+    assert timing["stopped_by"] == "interval" and BLOCK * MIN_BLOCKS <= timing["runs"] < 400
     assert result["latency"]["1"]["iterations"] == timing["runs"]
     main(["bench", str(folder / "model.onnx"), "--batches", "1", "--threads", "1",
           "--iterations", "7", "--no-stop", "--out", str(out)])  # fmt: skip

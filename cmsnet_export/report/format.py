@@ -97,17 +97,18 @@ def speedup_text(report: Mapping[str, Any]) -> str:
 
 
 def timing_lines(latency: Mapping[str, Any]) -> list[str]:
-    """Per batch: the speedup with its interval, the runs timed and why timing stopped."""
+    """Per batch: the speedup (the ratio of the medians) with its interval, the runs timed and
+    why timing stopped."""
     lines = []
     for batch, r in (latency.get("speedup") or {}).items():
         rule = r.get("rule")
         if r["interval"]:
             spread = (
-                f"{speedup_interval(latency, batch)}, {pct(r['confidence'], 1)} % interval of "
-                f"the median of {r['blocks']} block ratios"
+                f"{speedup_interval(latency, batch)}, {pct(r['confidence'], 0)} % bootstrap "
+                f"interval over {r['blocks']} blocks"
             )
         else:
-            spread = f"no interval: {r['blocks']} block(s) of {r['block']} are too few"
+            spread = f"no interval: {r['blocks']} block(s) of {r['block']} runs are too few"
         if rule is None:
             why = "a fixed count (no stop rule)"
         else:
