@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import functools
 import hashlib
 import json
 import os
@@ -23,8 +24,9 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 
@@ -362,6 +364,163 @@ def time_runs(run: Callable[[Any], object], x: Any, iterations: int, warmup: int
     return samples
 
 
+@dataclass(frozen=True)
+class StopRule:
+    """Stop timing once the estimate's ``ci`` interval lies within ±``rel_halfwidth`` of it.
+
+    Runs are timed in blocks (:data:`BLOCK` runs of each runtime, alternating which goes first).
+    The estimate is the median time of a lone runtime, or, timing a reference and an artefact
+    together, the ratio of their medians (the speedup): medians, because latencies are skewed
+    and this machine stalls single runs, which a mean would carry. Its interval is a percentile
+    bootstrap over blocks (:func:`block_bootstrap`): whole blocks are resampled, each with both
+    runtimes' runs, so the interval reflects the drift the two share within a block (interleaving
+    keeps that drift out of the ratio itself: both runtimes see the same mixture of loads), and
+    the block, not the run, is the independent unit. It is the more efficient of the two sound
+    choices: simulated (5 % noise per run, ±3 %), the distribution-free interval for the median
+    of the per-block ratios (exact coverage, no resampling) needed 80 runs of each in the median
+    to stop, this one 35 (50 once held to :data:`MIN_BLOCKS`).
+    The rule is checked after every block from ``min_runs`` runs of each on (raised to
+    :data:`MIN_BLOCKS` blocks): stopping when an interval is narrow enough is a fixed-width
+    sequential interval (Chow and Robbins, 1965), whose coverage tends to the nominal one as the
+    width shrinks; the width depends on the spread, not on where the estimate lies, so stopping
+    does not pick a lucky value. At the default rule the interval it stopped at held the true
+    ratio in 92 % of simulated runs, for a nominal 95 % (:data:`MIN_BLOCKS`).
+    """
+
+    #: the recipe schema (pydantic) validates this dataclass as it is, unknown keys refused
+    __pydantic_config__: ClassVar[dict[str, str]] = {"extra": "forbid"}
+
+    ci: float = 0.95
+    rel_halfwidth: float = 0.03
+    min_runs: int = 50
+
+    def __post_init__(self) -> None:
+        if not 0.5 < self.ci < 1:
+            raise ValueError(f"ci must lie strictly between 0.5 and 1, got {self.ci}")
+        if not 0 < self.rel_halfwidth < 1:
+            raise ValueError(
+                f"rel_halfwidth must lie strictly between 0 and 1, got {self.rel_halfwidth}"
+            )
+        if self.min_runs < 1:
+            raise ValueError(f"min_runs must be at least 1, got {self.min_runs}")
+
+
+#: Timed runs of each runtime per block: the unit the bootstrap resamples. Short, so that both
+#: runtimes of a block see about the same machine; long enough that one lead run per block (see
+#: :func:`time_blocks`) costs little.
+BLOCK = 5
+#: Fewer blocks give no interval, and the rule waits for this many: over few blocks a bootstrap
+#: interval is too narrow (simulated at the default rule, 5 % noise per run, the interval it
+#: stopped at held the true ratio in 89.7 % of 300 runs from 6 blocks on, 91.3 % from 8, 92.3 %
+#: from 10, for a nominal 95 %).
+MIN_BLOCKS = 10
+#: Bootstrap resamples per interval (a few to a hundred milliseconds here, once per block).
+RESAMPLES = 1000
+#: The confidence of the interval reported when no stop rule is used (a fixed count).
+REPORTED_CI = 0.95
+
+
+def block_bootstrap(
+    blocks: Sequence[np.ndarray], ci: float, resamples: int = RESAMPLES, seed: int = 0
+) -> list[tuple[float, float]] | None:
+    """Percentile intervals of the median (one runtime) or of the first runtime's median over
+    each other's (several), resampling whole blocks: ``blocks[i]`` is runtime i's blocks × runs
+    array (a short last block padded with NaN). None with fewer than :data:`MIN_BLOCKS` blocks.
+    Seeded: the same runs give the same interval."""
+    n = len(blocks[0])
+    if n < MIN_BLOCKS:
+        return None
+    pick = np.random.default_rng(seed).integers(0, n, (resamples, n))
+    median = np.nanmedian if any(np.isnan(b).any() for b in blocks) else np.median
+    medians = [median(b[pick].reshape(resamples, -1), axis=1) for b in blocks]
+    alpha = 100 * (1 - ci) / 2
+    return [
+        (float(np.percentile(q, alpha)), float(np.percentile(q, 100 - alpha)))
+        for q in _quantities(medians)
+    ]
+
+
+def _quantities(medians: Sequence[Any]) -> list[Any]:
+    """What is estimated from the runtimes' medians: the lone one, or the first over each other."""
+    return [medians[0]] if len(medians) == 1 else [medians[0] / m for m in medians[1:]]
+
+
+def time_blocks(
+    runs: Sequence[Callable[[], object]],
+    iterations: int,
+    warmup: int,
+    stop: StopRule | None,
+    on_block: Callable[[int], None] | None = None,
+) -> tuple[list[list[float]], list[dict[str, Any]]]:
+    """Time each of ``runs`` in alternating blocks until ``stop`` holds or ``iterations`` runs.
+
+    Returns the milliseconds of each run of each, and one record per estimate: the median time
+    of a lone runtime, else the first runtime's median over each other's (its speedup), with its
+    interval, the rule and the runs it took (:class:`StopRule` says why these statistics). With
+    several runtimes each block is led by one untimed run: alternating run by run would let one
+    runtime's thread pool, still spinning after its last call, steal cores from the other (seen
+    here: ONNX Runtime 45 → 58 ms right after a PyTorch call). ``on_block(runs)`` is called after
+    every block (progress bars).
+    """
+    for _ in range(warmup):
+        for run in runs:
+            run()
+    samples: list[list[float]] = [[] for _ in runs]
+    least = max(stop.min_runs, BLOCK * MIN_BLOCKS) if stop else iterations
+    ci = stop.ci if stop else REPORTED_CI
+    stopped = False
+    while len(samples[0]) < iterations and not stopped:
+        count = min(BLOCK, iterations - len(samples[0]))
+        order = list(range(len(runs)))
+        for i in order if (len(samples[0]) // BLOCK) % 2 == 0 else order[::-1]:
+            if len(runs) > 1:
+                runs[i]()  # untimed: lets the other runtime's threads go quiet
+            for _ in range(count):
+                start = time.perf_counter()
+                runs[i]()
+                samples[i].append((time.perf_counter() - start) * 1000)
+        if on_block is not None:
+            on_block(count)
+        if stop is not None and len(samples[0]) >= least:
+            stopped = all(
+                interval is not None
+                and max(x - interval[0], interval[1] - x) <= stop.rel_halfwidth * x
+                for x, interval in _estimates(samples, ci)
+            )
+    record = {
+        "rule": asdict(stop) if stop else None,
+        "block": BLOCK,
+        "blocks": -(-len(samples[0]) // BLOCK),
+        "runs": len(samples[0]),
+        "max_runs": iterations,
+        "stopped_by": "interval" if stopped else "count",
+        "confidence": ci,
+        "resamples": RESAMPLES,
+    }
+    statistic = "ratio of medians" if len(runs) > 1 else "median (ms)"
+    return samples, [
+        {"statistic": statistic, "estimate": x, "interval": list(interval) if interval else None}
+        | record
+        for x, interval in _estimates(samples, ci)
+    ]
+
+
+def _estimates(
+    samples: Sequence[Sequence[float]], ci: float
+) -> list[tuple[float, tuple[float, float] | None]]:
+    """Each estimate and its interval (None: too few blocks) from the runs so far."""
+    intervals = block_bootstrap([_as_blocks(s) for s in samples], ci)
+    points = _quantities([float(np.median(s)) for s in samples])
+    return [(x, intervals[i] if intervals else None) for i, x in enumerate(points)]
+
+
+def _as_blocks(runs: Sequence[float]) -> np.ndarray:
+    """Runs as a blocks × :data:`BLOCK` array, a short last block padded with NaN."""
+    padded = np.full(-(-len(runs) // BLOCK) * BLOCK, np.nan)
+    padded[: len(runs)] = runs
+    return padded.reshape(-1, BLOCK)
+
+
 def bench(
     onnx_path: str | Path,
     runtime: str = "onnxruntime",
@@ -371,12 +530,14 @@ def bench(
     batches: Sequence[int] = (1, 4),
     threads: int = 2,
     seed: int = 0,
+    stop: StopRule | None = StopRule(),
 ) -> dict[str, Any]:
     """Time ``onnx_path`` at each batch size on random inputs; returns the bench record.
 
-    A graph with a static batch of 1 is timed at batch 1 only; the other batch sizes are listed
-    under ``skipped`` with the reason, not treated as an error (it is how TensorRT-bound
-    artefacts are exported).
+    ``iterations`` runs per batch size at most, fewer once ``stop`` holds for the median
+    latency (None: exactly ``iterations``). A graph with a static batch of 1 is timed at batch
+    1 only; the other batch sizes are listed under ``skipped`` with the reason, not treated as
+    an error (it is how TensorRT-bound artefacts are exported).
     """
     path = Path(onnx_path)
     _check_arguments(path, iterations, warmup, batches)
@@ -392,7 +553,7 @@ def bench(
     runner.run(random_input(runner.shape, runner.dtype, first, seed))
     # what the session holds once loaded and warmed on one frame: weights, arena, kernels
     runtime_mb = round(rss_mb() - runner.rss_loaded_mb, 1)
-    latency, skipped = _time_batches(runner, batches, iterations, warmup, threads, seed)
+    latency, skipped = _time_batches(runner, batches, iterations, warmup, threads, seed, stop)
     return {
         "kind": "cmsnet-bench",
         "version": 1,
@@ -403,6 +564,7 @@ def bench(
         "runtime": runner.runtime,
         "threads": threads,
         "iterations": iterations,
+        "stop": asdict(stop) if stop else None,
         "warmup": warmup,
         "input": {
             "name": runner.input_name,
@@ -433,6 +595,7 @@ def _time_batches(
     warmup: int,
     threads: int,
     seed: int,
+    stop: StopRule | None,
 ) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
     """Statistics per batch size, and the batch sizes a static-batch graph cannot take."""
     latency: dict[str, dict[str, Any]] = {}
@@ -445,8 +608,10 @@ def _time_batches(
             )
             continue
         x = random_input(runner.shape, runner.dtype, batch, seed)
-        samples = time_runs(runner.run, x, iterations, warmup)
-        latency[str(batch)] = stats(samples, batch, runner.runtime, threads)
+        (samples,), (timing,) = time_blocks(
+            [functools.partial(runner.run, x)], iterations, warmup, stop
+        )
+        latency[str(batch)] = {**stats(samples, batch, runner.runtime, threads), "timing": timing}
     return latency, skipped
 
 
@@ -464,7 +629,7 @@ def fresh_process_memory_mb(
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.json"
         command = [sys.executable, str(Path(__file__).resolve()), str(path), "--runtime", runtime]
-        command += ["--iterations", "1", "--warmup", "0", "--batches", "1"]
+        command += ["--iterations", "1", "--warmup", "0", "--batches", "1", "--no-stop"]
         command += ["--threads", str(threads), "--out", str(out)]
         if providers:
             command += ["--providers", ",".join(providers)]
@@ -495,10 +660,31 @@ def summary_lines(result: dict[str, Any]) -> list[str]:
         lines.append(
             f"batch {batch}: {s['mean_ms']:.2f} ms ± {s['std_pct']:.1f} % "
             f"(p50 {s['p50_ms']:.2f}, p99 {s['p99_ms']:.2f}), {s['fps']:.1f} FPS, {s['iterations']} runs"
+            + _stop_text(s.get("timing"))
         )
     for batch, why in result["skipped"].items():
         lines.append(f"batch {batch}: {why}")
     return lines
+
+
+def _stop_text(timing: dict[str, Any] | None) -> str:
+    """How a batch's timing ended, for the summary line ("" for records from before the rule)."""
+    if not timing:
+        return ""
+    interval = timing["interval"]
+    spread = f" [{interval[0]:.2f}, {interval[1]:.2f}]" if interval else ""
+    why = {"interval": "stopped: interval within the rule", "count": "the full count"}
+    return f"; median {timing['estimate']:.2f} ms{spread}, {why[timing['stopped_by']]}"
+
+
+def stop_rule(ci: float, rel_halfwidth: float, min_runs: int, enabled: bool) -> StopRule | None:
+    """The rule from command-line options (both CLIs), with the option names in the error."""
+    if not enabled:
+        return None
+    try:
+        return StopRule(ci, rel_halfwidth, min_runs)
+    except ValueError as exc:
+        raise CmsnetError(f"stop rule: {exc} (--stop-ci, --stop-halfwidth, --min-runs)") from None
 
 
 def parse_batches(text: str) -> list[int]:
@@ -519,8 +705,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--providers", default="", help="comma-separated, e.g. CUDAExecutionProvider"
     )
-    parser.add_argument("--iterations", type=int, default=500)
+    parser.add_argument("--iterations", type=int, default=500, help="runs per batch, at most")
     parser.add_argument("--warmup", type=int, default=20)
+    parser.add_argument("--stop-ci", type=float, default=StopRule.ci)
+    parser.add_argument("--stop-halfwidth", type=float, default=StopRule.rel_halfwidth)
+    parser.add_argument("--min-runs", type=int, default=StopRule.min_runs)
+    parser.add_argument(
+        "--no-stop", action="store_true", help="time exactly --iterations runs (no stop rule)"
+    )
     parser.add_argument("--batches", default="1,4")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", type=Path, default=None)
@@ -534,6 +726,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.warmup,
             parse_batches(args.batches),
             args.threads,
+            stop=stop_rule(args.stop_ci, args.stop_halfwidth, args.min_runs, not args.no_stop),
         )
         out = write_bench(result, args.out)
     except CmsnetError as exc:

@@ -334,15 +334,17 @@ class Predictors:
 class Built:
     """A recipe's artefact built, scored and tidied in its folder: everything but its latency.
 
-    Plain data (no session, no network), so the timing phase may run in another process: a
-    sweep times each variant alone on its machine, after the parallel building is done.
+    Plain data (no session, no network), so the timing phase may run in another process, later:
+    a sweep keeps it on its shared folder until the variant's node is free to time it. Of the
+    eval frames it keeps only what timing and report.html use (the first ones, with both
+    networks' labels for the examples).
     """
 
     recipe: Recipe
     workdir: Path
     artifact: Path
     report: dict[str, Any]
-    results: dict[str, Any]
+    predictions: dict[str, list[np.ndarray]]  # "reference"/"artifact": the examples' labels
     images: np.ndarray
     labels: np.ndarray
     seconds: float
@@ -554,14 +556,15 @@ def build(
         recipe, ctx, predictors, eval_frames, eval_images, eval_labels, report
     )
     prune_files(ctx)
+    kept = max(recipe.report.examples, *recipe.report.latency.batches)
     built = Built(
         recipe,
         workdir,
         ctx.onnx_path,
         report,
-        results,
-        eval_images,
-        eval_labels,
+        {name: r.predictions for name, r in results.items()},
+        eval_images[:kept],
+        eval_labels[:kept],
         time.time() - started,
         peak_rss_mb(),
     )
@@ -569,12 +572,26 @@ def build(
 
 
 def measure_latency(built: Built, predictors: Predictors, log: Log) -> None:
-    """Latency, interleaved, same inputs and threads; then the artefact's memory in a fresh
-    process. Nothing else should run on the machine meanwhile."""
+    """Latency, interleaved, same inputs and threads, until the recipe's stop rule holds; then
+    the artefact's memory in a fresh process. Nothing else should run on the machine meanwhile.
+
+    The speedup is the median of the blocks' reference/artefact ratios, with its interval
+    (:class:`~cmsnet_export.bench.StopRule` says why); the means stay in the latency table.
+    """
     report, lat = built.report, built.recipe.report.latency
     ref_predictor, art_predictor = predictors.reference, predictors.artifact
-    log("timing reference and artefact (interleaved)")
-    report["latency"] = {"artifact": {}, "reference": {}}
+    rule = lat.stop
+    log(
+        "timing reference and artefact (interleaved), "
+        + (
+            f"until the speedup's {100 * rule.ci:g} % interval is within "
+            f"±{100 * rule.rel_halfwidth:g} % "
+            f"(at most {lat.iterations} runs of each)"
+            if rule
+            else f"{lat.iterations} runs of each"
+        )
+    )
+    report["latency"] = {"artifact": {}, "reference": {}, "speedup": {}}
     for batch in lat.batches:
         if isinstance(art_predictor.batch_dim, int) and art_predictor.batch_dim != batch:
             report["notes"].append(f"batch {batch} not timed: the graph has a static batch of 1")
@@ -593,13 +610,13 @@ def measure_latency(built: Built, predictors: Predictors, log: Log) -> None:
             iterations=lat.iterations if batch == 1 else (lat.iterations_batched or lat.iterations),
             warmup=lat.warmup,
             threads=lat.threads,
+            stop=lat.stop,
         )
-        report["latency"]["artifact"][str(batch)] = timed["artifact"]
-        report["latency"]["reference"][str(batch)] = timed["reference"]
-    b1 = report["latency"]["artifact"].get("1")
-    report["speedup"] = (
-        report["latency"]["reference"]["1"]["mean_ms"] / b1["mean_ms"] if b1 else None
-    )
+        for who in ("artifact", "reference"):
+            report["latency"][who][str(batch)] = timed.stats[who]
+        report["latency"]["speedup"][str(batch)] = timed.speedups["artifact"]
+    b1 = report["latency"]["speedup"].get("1")
+    report["speedup"] = b1["estimate"] if b1 else None
     report["memory"] = {
         "runtime_mb": fresh_process_memory_mb(built.artifact, lat.providers, lat.threads),
         "peak_rss_mb": 0.0,
@@ -620,7 +637,7 @@ def write_report(built: Built, seconds: float) -> None:
     (workdir / "report.json").write_text(json.dumps(report, indent=2))
     write_markdown(report, workdir / "report.md")
     write_html(
-        report, workdir / "report.html", examples=(built.images, built.labels, built.results)
+        report, workdir / "report.html", examples=(built.images, built.labels, built.predictions)
     )
 
 

@@ -241,7 +241,7 @@ def test_a_killed_sweep_resumes(cluster: str, first, setup) -> None:
     assert code == 0 and sorted(statuses.values()) == ["finished", "skipped"]
     assert statuses[done[0].parent.name] == "skipped" and done[0].stat().st_mtime_ns == mtime
     assert all(r.exists() for r in reports)
-    assert not list((out / ".sweep" / "staging").glob("*/*"))
+    assert not list((out / ".sweep" / "built").glob("*"))  # nothing left waiting for timing
 
 
 def test_bad_variants_are_refused_before_anything_runs(setup) -> None:
@@ -267,12 +267,12 @@ def test_bad_variants_are_refused_before_anything_runs(setup) -> None:
     assert not out.exists()
 
 
-def _refused(sweep: Path, out: Path) -> tuple[int, str]:
+def _refused(sweep: Path, out: Path, *extra: str) -> tuple[int, str]:
     from cmsnet_export.progress import console
 
     with console.capture() as captured:
         try:
-            main(["sweep", str(sweep), "--out", str(out)])
+            main(["sweep", str(sweep), "--out", str(out), *extra])
             code = 0
         except SystemExit as exc:
             code = int(exc.code or 0)
@@ -313,3 +313,88 @@ def test_the_export_key_follows_what_the_export_depends_on(setup, monkeypatch) -
     monkeypatch.setattr(exports, "GENERATOR_VERSION", "another")
     assert exports.prefix_key(sample) != sample_key  # another generator: another sample
     assert exports.prefix_key(recipe) == key  # a real data root does not depend on it
+
+
+def test_data_sets_every_variants_root(cluster: str, setup: dict[str, Path]) -> None:
+    """``sweep --data ROOT`` as a recipe run's ``--data``: the base names a root that does not
+    exist, the variant runs on ROOT, and its recipe file (what a rerun skips by) says so."""
+    out = setup["base"] / "with-data"
+    elsewhere = setup["base"] / "no-such-root"
+    sweep = write_sweep(setup["base"] / "data.yaml", setup["checkpoint"], elsewhere,
+                        "\n  steps.quantize:\n    fp32: null\n")  # fmt: skip
+    code, summary = _sweep(sweep, out, "--data", str(setup["data"]))
+    (variant,) = summary["variants"]
+    assert code == 0 and variant["status"] == "finished", variant["error"]
+    report = json.loads((out / "tiny_fp32" / "report.json").read_text())
+    assert report["data"]["root"] == str(setup["data"].resolve())
+    assert f"root: {setup['data'].resolve()}" in Path(variant["recipe"]).read_text()
+    code, again = _sweep(sweep, out, "--data", str(setup["data"]))
+    assert code == 0 and again["variants"][0]["status"] == "skipped"
+
+
+def test_data_applies_to_listed_recipes_and_is_checked(setup: dict[str, Path]) -> None:
+    from cmsnet_export.sweep import load_sweep
+
+    recipe = setup["base"] / "listed.yaml"
+    recipe.write_text(
+        f"name: listed\nmodel: {{checkpoint: {setup['checkpoint'].name}}}\n"
+        f"data: {{root: elsewhere}}\nsteps:\n{EXACT.replace('    -', '  -')}"
+    )
+    sweep = setup["base"] / "listed-sweep.yaml"
+    sweep.write_text("name: listed-sweep\nrecipes: [listed.yaml]\n")
+    out = setup["base"] / "listed-out"
+    (plain,) = load_sweep(sweep, out).variants
+    assert plain.path == recipe and plain.recipe.data.root == setup["base"] / "elsewhere"
+    (variant,) = load_sweep(sweep, out, setup["data"]).variants
+    assert variant.recipe.data.root == setup["data"].resolve()
+    assert variant.recipe.model.checkpoint == setup["checkpoint"]  # relative to listed.yaml
+    assert variant.path.parent == out / "sweep-listed-sweep" / "recipes"
+    assert variant.sha256 != plain.sha256
+    code, err = _refused(sweep, out, "--data", str(setup["base"] / "missing"))
+    assert code == 2 and err.count("\n") == 1
+    assert "--data: Kamino root does not exist" in err and str(setup["base"] / "missing") in err
+    assert not out.exists()
+
+
+def test_a_staged_build_reads_back_as_it_was_kept(setup: dict[str, Path], tmp_path: Path) -> None:
+    """What a killed driver leaves for the next one: the build's report, frames and labels, and
+    its folder as the build left it (a report a killed timing half-wrote is not part of it)."""
+    import numpy as np
+
+    from cmsnet_export.pipeline import Built
+    from cmsnet_export.recipe import load_recipe
+    from cmsnet_export.sweep import staged
+
+    recipe_path = tmp_path / "r.yaml"
+    recipe_path.write_text(
+        f"name: r\nmodel: {{checkpoint: {setup['checkpoint']}}}\nsteps:\n  - export: {{}}\n"
+    )
+    recipe, sha = load_recipe(recipe_path)
+    folder = staged.staged_folder(tmp_path / ".sweep", "r")
+    work = staged.work_folder(folder)
+    work.mkdir(parents=True)
+    (work / "model.onnx").write_bytes(b"onnx")
+    rng = np.random.default_rng(0)
+    labels = rng.integers(0, 5, (2, 6, 8), dtype=np.uint8)
+    built = Built(
+        recipe, work, work / "model.onnx", {"name": "r", "notes": ["n"]},
+        {"reference": list(labels), "artifact": list(labels[::-1])},
+        rng.integers(0, 256, (2, 6, 8, 3), dtype=np.uint8), labels, 12.5, 300.0,
+    )  # fmt: skip
+    assert staged.record(folder) is None  # not finished until its record is written
+    staged.save(built, folder, recipe_path, {"recipe_sha256": sha, "export": "key"})
+    (work / "report.md").write_text("half")
+    back = staged.load(folder)
+    assert (staged.record(folder) or {}).get("export") == "key"
+    assert back.report == built.report and back.artifact == built.artifact
+    assert (back.seconds, back.peak_rss_mb) == (12.5, 300.0)
+    assert np.array_equal(back.images, built.images) and np.array_equal(back.labels, labels)
+    assert all(
+        np.array_equal(a, b)
+        for n in ("reference", "artifact")
+        for a, b in zip(back.predictions[n], built.predictions[n], strict=True)
+    )
+    assert sorted(p.name for p in work.iterdir()) == ["model.onnx"]
+    recipe_path.write_text(recipe_path.read_text() + "seed: 1\n")
+    with pytest.raises(ValueError, match="changed since it was built"):
+        staged.load(folder)

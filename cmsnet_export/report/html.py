@@ -26,6 +26,8 @@ from .format import (
     pct,
     pct_interval,
     pp_interval,
+    speedup_text,
+    timing_lines,
 )
 from .markdown import (
     accounting_sentence,
@@ -133,7 +135,7 @@ def headline_html(report: Mapping[str, Any]) -> str:
         f"{esc(pct(acc['artifact'].get('miou')))} %), headline drop "
         f"{esc(pp_interval(acc.get('miou_headline_drop_pp'), iv.get('miou_headline_drop_pp')))}, "
         f"pixel agreement {esc(pct_interval(acc.get('pixel_agreement'), iv.get('pixel_agreement'), 3))}, "
-        f"<strong>speedup ×{esc(num(report.get('speedup')))}</strong> at batch 1 "
+        f"<strong>speedup {esc(speedup_text(report))}</strong> at batch 1 "
         f"({esc(num(art1.get('fps'), '.1f'))} FPS vs {esc(num(ref1.get('fps'), '.1f'))} FPS "
         f"reference), {gmacs(macs)} GMACs, {model.get('params_keras', 0):,} params (Keras count), "
         f"{mib(report.get('artifact_bytes', 0))} MiB."
@@ -210,9 +212,8 @@ def _examples_html(
 ) -> str:
     if examples is None:
         return ""
-    images, labels, results = examples
-    ref = getattr(results.get("reference"), "predictions", None) or []
-    art = getattr(results.get("artifact"), "predictions", None) or []
+    images, labels, predicted = examples
+    ref, art = predicted.get("reference") or [], predicted.get("artifact") or []
     fig = plots.example_strip(images, labels, ref, art, limit=limit)
     if fig is None:
         return ""
@@ -242,6 +243,7 @@ def render_html(
         _figures_html(report),
         "<h2>Latency</h2>",
         _latency_table(report["latency"]),
+        "".join(f"<p>{esc(line)}</p>" for line in timing_lines(report["latency"])),
         _accuracy_tables(report["accuracy"]),
         _budget_html(report),
         _examples_html(examples, examples_limit),
@@ -321,7 +323,7 @@ def write_html(
     path: Path,
     examples: tuple[np.ndarray, np.ndarray, dict[str, Any]] | None = None,
 ) -> None:
-    """Write report.html; ``examples`` = (images, labels, {"reference"/"artifact": Evaluation})."""
+    """Write report.html; ``examples`` = (images, labels, {"reference"/"artifact": labels})."""
     Path(path).write_text(render_html(report, examples), encoding="utf-8")
 
 

@@ -18,6 +18,8 @@ from .format import (
     pct,
     pct_interval,
     pp_interval,
+    speedup_text,
+    timing_lines,
 )
 
 
@@ -131,6 +133,7 @@ def render_report_markdown(report: dict[str, Any]) -> str:
     """report.md: the headline, then latency, accuracy, budget, steps, notes and the artefact."""
     out = _headline(report)
     out += ["", "## Latency", "", _latency_table(report["latency"])]
+    out += ["", *[f"- {line}" for line in timing_lines(report["latency"])]]
     out += ["", "## Accuracy per condition (mIoU %)", "", _condition_table(report["accuracy"])]
     out += _budget_section(report)
     kept = float_nodes(report)
@@ -163,7 +166,7 @@ def _headline(report: dict[str, Any]) -> list[str]:
         f"(reference {pct(acc['reference']['miou'])} % → artefact {pct(acc['artifact']['miou'])} %), "
         f"headline drop {pp_interval(acc.get('miou_headline_drop_pp'), iv.get('miou_headline_drop_pp'))}, "
         f"pixel agreement {pct_interval(acc['pixel_agreement'], iv.get('pixel_agreement'), 3)}, "
-        f"**speedup ×{num(report['speedup'])}** at batch 1 "
+        f"**speedup {speedup_text(report)}** at batch 1 "
         f"({num(art1.get('fps'), '.1f')} FPS vs {num(ref1.get('fps'), '.1f')} FPS reference), "
         f"{gmacs(model['macs_artifact_onnx'])} GMACs, {model['params_keras']:,} params (Keras count), "
         f"{mib(report['artifact_bytes'])} MiB.",

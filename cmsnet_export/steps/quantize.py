@@ -393,7 +393,8 @@ def _island_cost(
         warmup=3,
         threads=ctx.threads,
     )
-    artefact_ms, full_ms = timed["artifact"]["p50_ms"], timed["fully int8"]["p50_ms"]
+    artefact_ms = timed.stats["artifact"]["p50_ms"]
+    full_ms = timed.stats["fully int8"]["p50_ms"]
     return {
         "nodes": kept,
         "convs_in_float": {

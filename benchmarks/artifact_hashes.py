@@ -1,0 +1,113 @@
+"""Every shipped recipe, shrunk, run end to end: the sha256 of what each one emits.
+
+A restructure of the code must change no artefact. Running every shipped recipe at full size twice
+takes hours on this machine; this runs each one with all its steps at a small input (the shipped
+checkpoint's weights at ``--size``, the network is fully convolutional), on a small generated
+Kamino set, with its frame counts, epochs and timing cut down, and hashes every file the run
+emits except the reports (which hold timings and dates). Run it before and after a change:
+
+    python benchmarks/artifact_hashes.py --json /tmp/before.json
+    ... change the code ...
+    python benchmarks/artifact_hashes.py --against /tmp/before.json     # exit 1 on a difference
+
+The shrinking is one rule for every recipe, so the same recipe file gives the same small run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from cmsnet_export.checkpoint import load_checkpoint, save_checkpoint
+from cmsnet_export.data.synth import generate
+from cmsnet_export.models import build
+from cmsnet_export.pipeline import run_recipe
+
+REPO = Path(__file__).resolve().parent.parent
+CAPS = {"frames": 4, "count": 4, "generated": 4, "recalibrate_bn": 4, "epochs": 1, "batch": 2}
+TINY_LATENCY = {"iterations": 3, "warmup": 1, "batches": [1], "threads": 1, "stop": None}
+REPORTS = {"report.json", "report.md", "report.html"}
+
+
+def shrink(node: Any) -> Any:
+    """The recipe with every count capped (:data:`CAPS`); everything else as written."""
+    if isinstance(node, dict):
+        return {
+            k: min(v, CAPS[k]) if k in CAPS and isinstance(v, int) and v > 0 else shrink(v)
+            for k, v in node.items()
+        }
+    if isinstance(node, list):
+        return [shrink(v) for v in node]
+    return node
+
+
+def small_checkpoint(path: Path, size: tuple[int, int], folder: Path) -> Path:
+    shipped = load_checkpoint(path)
+    model = build(shipped.config, input_size=size)  # the graph its weights were trained in
+    model.load_state_dict(shipped.model.state_dict())
+    return save_checkpoint(model, folder / path.name, shipped.class_names)
+
+
+def small_recipe(recipe: Path, data: Path, size: tuple[int, int], folder: Path) -> Path:
+    spec = shrink(yaml.safe_load(recipe.read_text()))
+    checkpoint = (recipe.parent / spec["model"]["checkpoint"]).resolve()
+    spec["model"]["checkpoint"] = str(small_checkpoint(checkpoint, size, folder))
+    spec["data"] = {**spec.get("data", {}), "root": str(data)}
+    spec["report"] = {**spec.get("report", {}), "latency": TINY_LATENCY, "examples": 1}
+    out = folder / recipe.name
+    out.write_text(yaml.safe_dump(spec, sort_keys=False))
+    return out
+
+
+def hashes(folder: Path) -> dict[str, str]:
+    return {
+        p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name not in REPORTS and p.suffix not in {".png", ".log"}
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("recipes", nargs="*", type=Path)
+    parser.add_argument("--size", default="96x160", help="input HxW of the small runs")
+    parser.add_argument("--frames", type=int, default=60, help="generated frames (seed 3)")
+    parser.add_argument("--json", type=Path, help="write the hashes here")
+    parser.add_argument("--against", type=Path, help="compare with an earlier --json")
+    args = parser.parse_args()
+    recipes = args.recipes or sorted((REPO / "recipes").glob("*.yaml"))
+    size = tuple(int(v) for v in args.size.split("x"))
+    found: dict[str, dict[str, str]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        base = Path(tmp)
+        data = base / "kamino"
+        generate(data, frames=args.frames, seed=3, size=(size[0] * 2, size[1] * 2), progress=False)
+        for recipe in recipes:
+            small = small_recipe(recipe, data, size, base)  # type: ignore[arg-type]
+            run_recipe(small, out_dir=base / "out", log=lambda _: None)
+            found[recipe.stem] = hashes(base / "out" / yaml.safe_load(small.read_text())["name"])
+            print(
+                f"{recipe.stem}: "
+                + ", ".join(f"{k} {v[:12]}" for k, v in found[recipe.stem].items())
+            )
+    if args.json:
+        args.json.write_text(json.dumps(found, indent=2))
+    if not args.against:
+        return 0
+    before = json.loads(args.against.read_text())
+    differ = [n for n in found if before.get(n) != found[n]]
+    for name in differ:
+        print(f"DIFFERENT: {name}: {before.get(name)} → {found[name]}")
+    print(f"{len(found) - len(differ)} of {len(found)} recipes byte-identical to {args.against}")
+    return 1 if differ else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
