@@ -27,6 +27,7 @@ import yaml
 
 from cmsnet_export.checkpoint import load_checkpoint, save_checkpoint
 from cmsnet_export.data.synth import generate
+from cmsnet_export.errors import CmsnetError
 from cmsnet_export.models import build
 from cmsnet_export.pipeline import run_recipe
 
@@ -91,8 +92,16 @@ def main() -> int:
         generate(data, frames=args.frames, seed=3, size=(size[0] * 2, size[1] * 2), progress=False)
         for recipe in recipes:
             small = small_recipe(recipe, data, size, base)  # type: ignore[arg-type]
-            run_recipe(small, out_dir=base / "out", log=lambda _: None)
-            found[recipe.stem] = hashes(base / "out" / yaml.safe_load(small.read_text())["name"])
+            try:
+                run_recipe(small, out_dir=base / "out", log=lambda _: None)
+            except (
+                CmsnetError
+            ) as exc:  # shrunk, a budget may not hold: the same error is the same run
+                found[recipe.stem] = {"error": exc.message}
+            else:
+                found[recipe.stem] = hashes(
+                    base / "out" / yaml.safe_load(small.read_text())["name"]
+                )
             print(
                 f"{recipe.stem}: "
                 + ", ".join(f"{k} {v[:12]}" for k, v in found[recipe.stem].items())

@@ -183,7 +183,9 @@ def _run(v: RecipeVariants, args: argparse.Namespace) -> None:
         )
         for key in rows_ok:
             rows[key][runtime] = timed.stats[key]["p50_ms"]
-        rows.setdefault("fp32", {"label": "FP32 (the export)"})[runtime] = timed.stats["fp32"]["p50_ms"]
+        rows.setdefault("fp32", {"label": "FP32 (the export)"})[runtime] = timed.stats["fp32"][
+            "p50_ms"
+        ]
     header = (
         f"{v.recipe.model.arrangement or ''} on {base.data.source}: {len(val[0])} val / "
         f"{len(v.frames)} test frames, {len(calib)} calibration frames; {cpu_name()} "

@@ -29,7 +29,7 @@ import numpy as np
 from cmsnet_export.bench import StopRule, cpu_name
 from cmsnet_export.latency import time_interleaved
 from cmsnet_export.log_setup import quiet_onnxruntime
-from cmsnet_export.pipeline import load_model
+from cmsnet_export.pipeline.build import load_model
 from cmsnet_export.recipe import ModelRef
 from cmsnet_export.runtimes import OrtPredictor, TorchPredictor
 

@@ -23,7 +23,7 @@ import numpy as np
 from .data.kamino import Frame
 from .latency import time_interleaved
 from .models.cmsnet import CMSNet
-from .pipeline import build_context
+from .pipeline.build import build_context
 from .recipe import Recipe, load_recipe
 from .runtimes import OrtPredictor, TorchPredictor
 from .scoring import Evaluation, evaluate

@@ -25,7 +25,7 @@ from cmsnet_export.data import resolve_data
 from cmsnet_export.data.kamino import load_frames
 from cmsnet_export.data.labelme import CLASSES
 from cmsnet_export.errors import CmsnetError
-from cmsnet_export.pipeline import environment
+from cmsnet_export.pipeline.facts import environment
 from cmsnet_export.robustness import fog, noise, robustness
 from cmsnet_export.runtimes import OrtPredictor
 from cmsnet_export.scoring import evaluate

@@ -17,7 +17,7 @@ from cmsnet_export.cli import main
 from cmsnet_export.data import load_frames, normalise_batch, scan_kamino
 from cmsnet_export.finetune import agreement_with_teacher, recalibrate_batchnorm
 from cmsnet_export.models import build, layer_table
-from cmsnet_export.pipeline import build_context
+from cmsnet_export.pipeline.build import build_context
 from cmsnet_export.recipe import load_recipe
 from cmsnet_export.steps import STEPS
 from cmsnet_export.train import AugmentConfig

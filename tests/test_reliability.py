@@ -163,7 +163,7 @@ def _complete(folder: Path) -> dict:
 def test_kill_inside_the_publishing_window_leaves_a_whole_artefact(
     sig: signal.Signals, tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
 ) -> None:
-    from cmsnet_export.pipeline import PAUSE_IN_PUBLISH
+    from cmsnet_export.pipeline.publish import PAUSE_IN_PUBLISH
 
     out = tmp_path / "out"
     second = _publish_window_run(tmp_path, tiny_checkpoint, tiny_data, out)
@@ -201,16 +201,17 @@ def test_publishing_without_an_atomic_exchange_restores_the_old_artefact(
     """On a filesystem without RENAME_EXCHANGE the old artefact is moved aside: an interrupt
     between the two renames puts it back, and so does the next run after a SIGKILL."""
     from cmsnet_export import pipeline
+    from cmsnet_export.pipeline import publish
 
     out = tmp_path / "out"
     second = _publish_window_run(tmp_path, tiny_checkpoint, tiny_data, out)
-    monkeypatch.setattr(pipeline, "_exchange", lambda a, b: False)
+    monkeypatch.setattr(publish, "_exchange", lambda a, b: False)
 
     def interrupted() -> None:
         assert not (out / "pub").exists()  # inside the window: moved aside
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(pipeline, "_pause_for_tests", interrupted)
+    monkeypatch.setattr(publish, "_pause_for_tests", interrupted)
     with pytest.raises(KeyboardInterrupt):
         pipeline.run_recipe(second, out_dir=out, log=lambda _: None)
     assert _complete(out / "pub")["recipe"]["description"] == ""

@@ -361,7 +361,7 @@ def test_a_staged_build_reads_back_as_it_was_kept(setup: dict[str, Path], tmp_pa
     its folder as the build left it (a report a killed timing half-wrote is not part of it)."""
     import numpy as np
 
-    from cmsnet_export.pipeline import Built
+    from cmsnet_export.pipeline.build import Built
     from cmsnet_export.recipe import load_recipe
     from cmsnet_export.sweep import staged
 

@@ -34,7 +34,7 @@ from cmsnet_export.deploy.targets import targets
 from cmsnet_export.errors import CmsnetError, RecipeError
 from cmsnet_export.models import build
 from cmsnet_export.models.interpolation import separable_resize
-from cmsnet_export.pipeline import build_context, run_steps
+from cmsnet_export.pipeline.build import build_context, run_steps
 from cmsnet_export.recipe import load_recipe
 from cmsnet_export.report.compare import Constraints, compare
 

@@ -30,34 +30,15 @@ import onnx
 import torch
 import torch.nn.functional as F
 from onnx import numpy_helper
-from pydantic import BaseModel, ConfigDict, Field
 
 from ..progress import progress_bar
+from .config import AdaRoundConfig
 from .qdq_torch import QdqNetwork, replay
 from .quantizer import QdqQuantizer
 
 #: The rectified sigmoid's stretch (ζ, γ) and the regulariser's β schedule, as in the paper.
 ZETA, GAMMA = 1.1, -0.1
 BETA_START, BETA_END = 20.0, 2.0
-
-
-class AdaRoundConfig(BaseModel):
-    """The ``quantize.adaround`` options."""
-
-    model_config = ConfigDict(extra="forbid")
-    iterations: int = Field(300, ge=10, description="optimisation steps per layer")
-    frames: int = Field(
-        8, ge=2, description="calibration frames (a quarter of them held out to measure)"
-    )
-    crop: tuple[int, int] | None = Field(
-        (241, 385), description="crop of each frame the layers are fitted on (h, w); null: whole"
-    )
-    positions: int = Field(
-        4096, ge=64, description="output positions per layer the rounding is fitted on"
-    )
-    lr: float = Field(0.01, gt=0, description="Adam's rate on the rounding variables")
-    regularisation: float = Field(0.01, gt=0, description="λ of the round-to-0/1 regulariser")
-    seed: int = 0
 
 
 def _soft(v: torch.Tensor) -> torch.Tensor:

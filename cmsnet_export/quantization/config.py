@@ -10,11 +10,29 @@ from __future__ import annotations
 import re
 from typing import Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ..config_io import StepConfig
 from ..finetune import FinetuneOptions
-from .adaround import AdaRoundConfig
+
+
+class AdaRoundConfig(BaseModel):
+    """The ``quantize.adaround`` options."""
+
+    model_config = ConfigDict(extra="forbid")
+    iterations: int = Field(300, ge=10, description="optimisation steps per layer")
+    frames: int = Field(
+        8, ge=2, description="calibration frames (a quarter of them held out to measure)"
+    )
+    crop: tuple[int, int] | None = Field(
+        (241, 385), description="crop of each frame the layers are fitted on (h, w); null: whole"
+    )
+    positions: int = Field(
+        4096, ge=64, description="output positions per layer the rounding is fitted on"
+    )
+    lr: float = Field(0.01, gt=0, description="Adam's rate on the rounding variables")
+    regularisation: float = Field(0.01, gt=0, description="λ of the round-to-0/1 regulariser")
+    seed: int = 0
 
 
 class CalibrationConfig(StepConfig):

@@ -9,7 +9,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from ..pipeline import Log, output_lock, sigterm_as_interrupt
+from ..pipeline.build import Log
+from ..pipeline.publish import output_lock, sigterm_as_interrupt
 from ..report.compare import Constraints
 from .plan import load_sweep, sweep_folder, write_recipes
 from .report import export_lines, summarise, summary_lines, write

@@ -22,7 +22,8 @@ from typing import Any
 from ..artefact_metadata import package_version
 from ..bench import sha256
 from ..data.synth import GENERATOR_VERSION
-from ..pipeline import Log, StepsDone, build_context, run_steps
+from ..pipeline.build import Log, build_context, run_steps
+from ..pipeline.facts import StepsDone
 from ..recipe import Recipe
 from ..steps.base import StepContext
 

@@ -18,7 +18,6 @@ import socket
 import time
 import traceback
 from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,21 +26,15 @@ import ray
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from ..errors import CmsnetError
-from ..pipeline import (
-    Predictors,
-    build,
-    load_model,
-    publish,
-    resume_folder,
-    time_and_write,
-)
+from ..pipeline.accuracy import Predictors
+from ..pipeline.build import Log, build, load_model
+from ..pipeline.publish import publish, resume_folder
+from ..pipeline.timing import time_and_write
 from ..progress import progress_bar
 from ..recipe import load_recipe
 from . import staged
 from .exports import build_export, cached, prefix_key, restorer
 from .plan import SweepPlan, Variant, sweep_folder
-
-Log = Callable[[str], None]
 
 
 def _file_log(path: str) -> Log:

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from ..pipeline import Built
+from ..pipeline.build import Built
 from ..recipe import load_recipe
 
 RECORD = "built.json"
