@@ -59,8 +59,10 @@ def small_checkpoint(path: Path, size: tuple[int, int], folder: Path) -> Path:
 def small_recipe(recipe: Path, data: Path, size: tuple[int, int], folder: Path) -> Path:
     spec = shrink(yaml.safe_load(recipe.read_text()))
     checkpoint = (recipe.parent / spec["model"]["checkpoint"]).resolve()
-    spec["model"]["checkpoint"] = str(small_checkpoint(checkpoint, size, folder))
-    spec["data"] = {**spec.get("data", {}), "root": str(data)}
+    # relative to the small recipe: the same recipe file (and sha256, which the artefact's
+    # metadata records) whatever temporary folder it is written in
+    spec["model"]["checkpoint"] = small_checkpoint(checkpoint, size, folder).name
+    spec["data"] = {**spec.get("data", {}), "root": data.name}
     spec["report"] = {**spec.get("report", {}), "latency": TINY_LATENCY, "examples": 1}
     out = folder / recipe.name
     out.write_text(yaml.safe_dump(spec, sort_keys=False))
