@@ -28,7 +28,7 @@ import yaml
 from cmsnet_export.checkpoint import load_checkpoint, save_checkpoint
 from cmsnet_export.data.synth import generate
 from cmsnet_export.errors import CmsnetError
-from cmsnet_export.models import build
+from cmsnet_export.models import ArrangementConfig, build
 from cmsnet_export.pipeline import run_recipe
 
 REPO = Path(__file__).resolve().parent.parent
@@ -50,18 +50,27 @@ def shrink(node: Any) -> Any:
 
 
 def small_checkpoint(path: Path, size: tuple[int, int], folder: Path) -> Path:
-    shipped = load_checkpoint(path)
-    model = build(shipped.config, input_size=size)  # the graph its weights were trained in
-    model.load_state_dict(shipped.model.state_dict())
-    return save_checkpoint(model, folder / path.name, shipped.class_names)
+    """The shipped weights in their own graph at ``size``, made once into ``folder``: the runs
+    before and after a change then read the very same file."""
+    out = folder / f"{path.stem}-{size[0]}x{size[1]}.safetensors"
+    if not out.exists():
+        shipped = load_checkpoint(path)
+        config = ArrangementConfig.model_validate(
+            {**shipped.config.model_dump(), "input_size": size}
+        )
+        model = build(config)
+        model.load_state_dict(shipped.model.state_dict())
+        save_checkpoint(model, out, shipped.class_names)
+    return out
 
 
-def small_recipe(recipe: Path, data: Path, size: tuple[int, int], folder: Path) -> Path:
+def small_recipe(
+    recipe: Path, data: Path, size: tuple[int, int], checkpoints: Path, folder: Path
+) -> Path:
     spec = shrink(yaml.safe_load(recipe.read_text()))
     checkpoint = (recipe.parent / spec["model"]["checkpoint"]).resolve()
-    # relative to the small recipe: the same recipe file (and sha256, which the artefact's
-    # metadata records) whatever temporary folder it is written in
-    spec["model"]["checkpoint"] = small_checkpoint(checkpoint, size, folder).name
+    # the same recipe file (its sha256 is in the artefact's metadata) in any temporary folder
+    spec["model"]["checkpoint"] = str(small_checkpoint(checkpoint, size, checkpoints))
     spec["data"] = {**spec.get("data", {}), "root": data.name}
     spec["report"] = {**spec.get("report", {}), "latency": TINY_LATENCY, "examples": 1}
     out = folder / recipe.name
@@ -82,18 +91,25 @@ def main() -> int:
     parser.add_argument("recipes", nargs="*", type=Path)
     parser.add_argument("--size", default="96x160", help="input HxW of the small runs")
     parser.add_argument("--frames", type=int, default=60, help="generated frames (seed 3)")
+    parser.add_argument(
+        "--checkpoints",
+        type=Path,
+        default=Path.home() / ".cache" / "cmsnet-export" / "artifact-hashes",
+        help="where the small checkpoints are made once and kept",
+    )
     parser.add_argument("--json", type=Path, help="write the hashes here")
     parser.add_argument("--against", type=Path, help="compare with an earlier --json")
     args = parser.parse_args()
     recipes = args.recipes or sorted((REPO / "recipes").glob("*.yaml"))
     size = tuple(int(v) for v in args.size.split("x"))
+    args.checkpoints.mkdir(parents=True, exist_ok=True)
     found: dict[str, dict[str, str]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp)
         data = base / "kamino"
         generate(data, frames=args.frames, seed=3, size=(size[0] * 2, size[1] * 2), progress=False)
         for recipe in recipes:
-            small = small_recipe(recipe, data, size, base)  # type: ignore[arg-type]
+            small = small_recipe(recipe, data, size, args.checkpoints, base)  # type: ignore[arg-type]
             try:
                 run_recipe(small, out_dir=base / "out", log=lambda _: None)
             except (

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,7 +21,7 @@ from typing import Any
 
 import torch
 from safetensors import SafetensorError, safe_open
-from safetensors.torch import save_file
+from safetensors.torch import save
 
 from .data.labelme import CLASSES
 from .errors import CheckpointError
@@ -67,7 +68,8 @@ def save_checkpoint(
     config = model.config
     tensors = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
     header = {"arrangement": config.model_dump_json(), "class_names": json.dumps(list(class_names))}
-    _atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=header))
+    data = canonical_header(save(tensors, metadata=header))
+    _atomic_write(path, lambda tmp: tmp.write_bytes(data))
     sidecar = {
         "arrangement": config.name,
         "config": config.model_dump(),
@@ -79,6 +81,24 @@ def save_checkpoint(
     }
     _atomic_write(sidecar_path(path), lambda tmp: tmp.write_text(json.dumps(sidecar, indent=2)))
     return path
+
+
+def canonical_header(data: bytes) -> bytes:
+    """The safetensors bytes with the header's metadata in sorted order.
+
+    safetensors writes its metadata from a Rust HashMap, whose order is random per process, so
+    the same network saved twice gave two files with different sha256 (and an artefact's
+    metadata records its checkpoint's): sorted, a checkpoint is a function of its contents.
+    The header keeps its length (the padding absorbs any difference), so offsets do not move.
+    """
+    (length,) = struct.unpack("<Q", data[:8])
+    header = json.loads(data[8 : 8 + length])
+    if "__metadata__" in header:
+        header["__metadata__"] = dict(sorted(header["__metadata__"].items()))
+    text = json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode()
+    if len(text) > length:  # cannot happen for the same content; keep the file as written
+        return data
+    return data[:8] + text.ljust(length) + data[8 + length :]
 
 
 def _read_tensors(path: Path, allow_pickle: bool) -> tuple[dict[str, torch.Tensor], dict]:

@@ -212,3 +212,32 @@ def test_padding_is_in_the_exported_convs_pads(padding: str, tmp_path: Path) -> 
     (ours,) = session.run(None, {"image": x.numpy()})
     with torch.no_grad():
         np.testing.assert_allclose(ours, model(x).numpy(), rtol=0, atol=1e-4)
+
+
+def test_build_overrides_a_configs_fields() -> None:
+    config = arrangement("CM3")
+    assert build(config, input_size=(64, 96)).config.input_size == (64, 96)
+    with pytest.raises(ValueError):
+        build(config, output_stride=5)
+
+
+def test_a_network_saved_in_two_processes_is_one_file(tmp_path: Path) -> None:
+    """safetensors orders its header's metadata at random per process; the checkpoint does not
+    (an artefact records its checkpoint's sha256, so the same weights must be the same file)."""
+    import hashlib
+    import subprocess
+    import sys
+
+    script = (
+        "import sys, torch\n"
+        "from cmsnet_export.checkpoint import save_checkpoint\n"
+        "from cmsnet_export.models import build\n"
+        "torch.manual_seed(0)\n"
+        "save_checkpoint(build('CM3', input_size=(32, 48)), sys.argv[1])\n"
+    )
+    digests = set()
+    for i in range(6):  # 2 keys: an unsorted header passes six times by chance 1 in 32
+        path = tmp_path / f"{i}.safetensors"
+        subprocess.run([sys.executable, "-c", script, str(path)], check=True, timeout=120)
+        digests.add(hashlib.sha256(path.read_bytes()).hexdigest())
+    assert len(digests) == 1

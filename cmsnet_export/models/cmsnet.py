@@ -173,7 +173,8 @@ class CMSNet(nn.Module):
 
 
 def build(config: ArrangementConfig | str, **overrides: object) -> CMSNet:
-    """Build a CMSNet from a config or an arrangement name (CM0–CM8)."""
+    """Build a CMSNet from a config or an arrangement name (CM0–CM8), with fields overridden
+    (``input_size=…``) either way."""
     if isinstance(config, str):
-        config = arrangement(config, **overrides)
-    return CMSNet(config)
+        return CMSNet(arrangement(config, **overrides))
+    return CMSNet(ArrangementConfig.model_validate({**config.model_dump(), **overrides}))
