@@ -33,20 +33,30 @@ from cmsnet_export.pipeline import run_recipe
 
 REPO = Path(__file__).resolve().parent.parent
 CAPS = {"frames": 4, "count": 4, "generated": 4, "recalibrate_bn": 4, "epochs": 1, "batch": 2}
+# an accuracy budget loosened so that a network at 96×160 on 13 val frames can meet it after a
+# few rounds: the budget's artefact is then written, and compared, too
+CAPS |= {"min_pixel_agreement": 0.9, "max_excluded": 12}
+FLOORS = {"max_miou_drop": 2.0, "max_condition_drop": 10.0}
 TINY_LATENCY = {"iterations": 3, "warmup": 1, "batches": [1], "threads": 1, "stop": None}
 REPORTS = {"report.json", "report.md", "report.html"}
 
 
 def shrink(node: Any) -> Any:
-    """The recipe with every count capped (:data:`CAPS`); everything else as written."""
+    """The recipe with every count capped (:data:`CAPS`, :data:`FLOORS`); the rest as written."""
     if isinstance(node, dict):
-        return {
-            k: min(v, CAPS[k]) if k in CAPS and isinstance(v, int) and v > 0 else shrink(v)
-            for k, v in node.items()
-        }
+        return {k: _shrunk(k, v) for k, v in node.items()}
     if isinstance(node, list):
         return [shrink(v) for v in node]
     return node
+
+
+def _shrunk(key: str, value: Any) -> Any:
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0:
+        if key in CAPS:
+            return min(value, CAPS[key])
+        if key in FLOORS:
+            return max(value, FLOORS[key])
+    return shrink(value)
 
 
 def small_checkpoint(path: Path, size: tuple[int, int], folder: Path) -> Path:

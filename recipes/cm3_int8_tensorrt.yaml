@@ -15,7 +15,7 @@ steps:
   - fuse_bn: {}
   - export: {opset: 17, simplify: true, dynamic_batch: false}
   - quantize:
-      calibration: {frames: 32, split: train, stratify: condition, method: minmax, seed: 0}
+      calibration: {frames: 32, split: train, stratify: condition, method: mse, seed: 0}
       target: tensorrt
       tensorrt_calibration_cache: true
       tensorrt_version: "8.6.1"

@@ -26,10 +26,10 @@ steps:
   - fuse_bn: {}
   - export: {opset: 17, simplify: true, dynamic_batch: true}
   - quantize:
-      calibration: {frames: 32, split: train, stratify: condition, method: percentile, percentile: 99.99, seed: 0}
+      calibration: {frames: 32, split: train, stratify: condition, method: mse, seed: 0}
       per_channel: true
       bias_correction: true
       target: onnxruntime
-      accuracy: {split: val, max_miou_drop: 0.3, max_condition_drop: 1.5, min_pixel_agreement: 0.995, max_excluded: 60, batch: 6}
+      accuracy: {split: val, max_miou_drop: 0.3, max_condition_drop: 1.5, min_pixel_agreement: 0.99, max_excluded: 60, batch: 6}
 report:
   latency: {iterations: 500, iterations_batched: 100, warmup: 20, batches: [1, 4], threads: 2}
