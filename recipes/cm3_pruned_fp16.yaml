@@ -3,8 +3,8 @@
 # the Drive PX2's, where FP16 is the fast path and removed MACs count too. On this CPU ONNX Runtime
 # runs FP16 slower than FP32 (the report says so). The extra frames, measured on the same network
 # exported in FP32: test pixel agreement 96.32 -> 97.44 %, headline mIoU drop 6.67 -> 3.35 pp,
-# fine-tune 9.8 -> 20.7 CPU min (see the README); cm3_pruned_int8 keeps the shorter recovery,
-# because with this one its INT8 budget is not met (a condition bound, see the README).
+# fine-tune 9.8 -> 20.7 CPU min (docs/pruning.md); cm3_pruned_int8 keeps the shorter recovery,
+# because with this one its INT8 budget is not met (a condition bound, docs/pruning.md).
 name: cm3_pruned_fp16
 target: tensorrt-10
 model:

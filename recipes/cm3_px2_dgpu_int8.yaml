@@ -21,8 +21,9 @@ steps:
   - fuse_bn: {}
   - export: {simplify: true}          # opset 9, static batch, legacy form: set by the target
   - quantize:
-      # the cache holds these ranges (percentile 99.99, as cm3_int8: README, Runtimes compared)
-      calibration: {frames: 32, split: train, stratify: condition, method: percentile, percentile: 99.99, seed: 0}
+      # the cache holds these ranges: per-tensor MSE (docs/targets.md measures this recipe; with
+      # percentile 99.99 the stand-in lost 1.49 pp mIoU, 97.17 % agreement on the 73 test frames)
+      calibration: {frames: 32, split: train, stratify: condition, method: mse, seed: 0}
       per_channel: true
 report:
   latency: {iterations: 200, warmup: 20, batches: [1], threads: 2}

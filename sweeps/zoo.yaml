@@ -3,7 +3,7 @@
 # their own recipes are written. The checkpoints are artifacts/checkpoints/cm*.safetensors
 # (recipes/training/ says how each was trained). Timing: 100 batch-1 runs per variant and per
 # PyTorch reference instead of the recipes' 500 + batch 4: all 20 variants took 51 min on this
-# 2-core CPU (local Ray); the README's zoo table is this file's run.
+# 2-core CPU (local Ray); docs/sweeps.md's zoo table is this file's run.
 #   cmsnet-export sweep sweeps/zoo.yaml --min-fps 20 --max-miou-drop 0.3
 name: zoo
 base: ../recipes/cm3_fp32.yaml
