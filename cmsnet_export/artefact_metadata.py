@@ -97,9 +97,10 @@ class Isa(_Strict):
 class Int8Arithmetic(_Strict):
     """How an int8 artefact's integer arithmetic relates to the CPU it runs on.
 
-    ``exact_on`` is ``any`` when no x86-64 CPU can saturate on it (7-bit weights, or weights kept
-    in float behind Q/DQ for TensorRT), ``vnni`` when only CPUs with 32-bit int8 accumulation
-    (VNNI, AMX) compute the graph as written. ``built_on`` is where it was calibrated, budgeted
+    ``exact_on`` is ``any`` when no x86-64 CPU can saturate on it (7-bit weights, or int8
+    activations as TensorRT's: only uint8×int8 pairs are summed in 16 bits), ``vnni`` when only
+    CPUs with 32-bit int8 accumulation (VNNI, AMX) compute the graph as written (uint8
+    activations with 8-bit weights). ``built_on`` is where it was calibrated, budgeted
     and measured; ``exact_there`` what :mod:`quantization.exactness` found on that CPU.
     """
 

@@ -34,8 +34,8 @@ EXACT = "  - remove: {softmax: argmax, dropout: true}\n  - fuse_bn: {}\n  - expo
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """The shipped CM3 at ``QUARTER`` quantized three ways: the default preset, 8-bit weights,
-    and the default with a float island in the middle of the backbone."""
+    """The shipped CM3 at ``QUARTER`` quantized four ways: the default preset, 8-bit weights
+    (uint8 and int8 activations), and the default with a float island in the backbone."""
     base = tmp_path_factory.mktemp("isa")
     checkpoint = shipped_cm3_at(QUARTER, base)
     data = generate(base / "tree", frames=12, seed=5, size=QUARTER, progress=False)
@@ -43,6 +43,7 @@ def built(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     variants = {
         "default": "",
         "w8": ", weight_bits: 8",
+        "s8w8": ", weight_bits: 8, activation_type: int8",
         "island": ", exclude: [/model/backbone/blocks.5/conv/conv.2/conv.2.0/Conv]",
     }
     for name, options in variants.items():
@@ -107,6 +108,27 @@ def test_exactness_check_reads_the_graph_it_runs(built: dict[str, Path]) -> None
         assert (q == conv.weight).all()
         checked += 1
     assert checked
+
+
+def test_int8_activations_with_8bit_weights_are_exact_anywhere(
+    built: dict[str, Path], monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Only uint8×int8 pairs are summed in 16 bits: int8 activations (TensorRT's form) with 8-bit
+    weights compute their QDQ graph on this CPU, the metadata says any CPU will, and no warning."""
+    from cmsnet_export import runtimes
+
+    arithmetic = _checks(built["s8w8"])["int8_arithmetic"]
+    assert arithmetic["weight_bits"] == 8 and arithmetic["convs"] > 30
+    assert arithmetic["exact"], arithmetic["off_convs"]
+    path = built["s8w8"] / "model.int8.onnx"
+    metadata = read_metadata(path)
+    assert metadata is not None and metadata.int8 is not None
+    assert metadata.int8.activation_type == "int8" and metadata.int8.exact_on == "any"
+    monkeypatch.setattr(runtimes, "cpu_isa", lambda: {"class": "avx2", "flags": ["avx2"]})
+    monkeypatch.setattr(runtimes, "_warned", set())
+    with caplog.at_level(logging.WARNING, logger="cmsnet_export.runtimes"):
+        runtimes.OrtPredictor(path, threads=1)
+    assert not caplog.records
 
 
 def test_an_artefact_built_for_vnni_warns_once_on_a_cpu_without(

@@ -322,10 +322,13 @@ def _arithmetic(
                 else "the runtime's int8 kernels are not exact here"
             )
         )
+    signed = preset.activation_type == QuantType.QInt8
     return Int8Arithmetic(
         weight_bits=preset.weight_bits,
-        activation_type="int8" if preset.activation_type == QuantType.QInt8 else "uint8",
-        exact_on="any" if preset.weight_bits <= 7 else "vnni",
+        activation_type="int8" if signed else "uint8",
+        # only u8×s8 with 8-bit weights saturates (vpmaddubsw); int8×int8 takes another kernel,
+        # measured exact here on CM3 at full size, as 7-bit weights are
+        exact_on="any" if preset.weight_bits <= 7 or signed else "vnni",
         built_on=Isa(cpu=cpu_name(), isa_class=isa["class"], flags=isa["flags"]),
         exact_there=bool(exactness["exact"]),
     )
