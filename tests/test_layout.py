@@ -14,9 +14,10 @@ def _module(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def import_graph() -> dict[str, set[str]]:
+def import_graph(unresolved: list[str] | None = None) -> dict[str, set[str]]:
     """Module → the package's modules it imports (``from x import y`` counts ``x.y`` where that
-    is a module, else ``x``), every import statement, under ``TYPE_CHECKING`` or in a function."""
+    is a module, else ``x``), every import statement, under ``TYPE_CHECKING`` or in a function.
+    A relative import naming no module of the package is appended to ``unresolved``."""
     paths = {_module(p): p for p in PACKAGE.rglob("*.py")}
     graph: dict[str, set[str]] = {m: set() for m in paths}
     for name, path in paths.items():
@@ -36,6 +37,8 @@ def import_graph() -> dict[str, set[str]]:
                     hit = sub if sub in paths else target
                     if hit in paths and hit != name:
                         graph[name].add(hit)
+                    elif node.level and hit not in paths and unresolved is not None:
+                        unresolved.append(f"{name}: from {'.' * node.level}{node.module} import")
     return graph
 
 
@@ -73,6 +76,14 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 def test_the_package_has_no_import_circle() -> None:
     assert cycles(import_graph()) == []
+
+
+def test_every_relative_import_names_a_module_of_the_package() -> None:
+    """A moved module leaves its function-level imports behind (``pipeline/build.py`` once
+    imported ``.keras_import``, found by one Keras test only): every one must resolve."""
+    unresolved: list[str] = []
+    import_graph(unresolved)
+    assert unresolved == []
 
 
 def test_the_check_finds_a_circle_and_reads_every_kind_of_import() -> None:

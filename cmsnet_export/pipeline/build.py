@@ -57,7 +57,7 @@ class FrameCache:
 def load_model(ref: ModelRef) -> Checkpoint:
     """The recipe's reference network: a checkpoint, or Keras weights imported as import-keras does."""
     if ref.keras_weights is not None:
-        from .keras_import import import_keras
+        from ..keras_import import import_keras
 
         assert ref.arrangement is not None  # the recipe schema demands it
         return import_keras(
