@@ -228,13 +228,17 @@ def test_a_killed_sweep_resumes(cluster: str, first, setup) -> None:
         command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
     reports = [out / n / "report.json" for n in ("tiny_q2", "tiny_q3")]
-    deadline = time.time() + 240
-    while not any(r.exists() for r in reports) and driver.poll() is None and time.time() < deadline:
+    started = time.time()
+    # a variant takes seconds on a quiet machine and minutes on a loaded one (seen: > 240 s)
+    while not any(r.exists() for r in reports) and driver.poll() is None:
+        assert time.time() - started < 600, "no variant published within 600 s"
         time.sleep(0.2)
+    exited = driver.poll()
     driver.send_signal(signal.SIGKILL)
     driver.wait(timeout=60)
     done = [r for r in reports if r.exists()]
-    assert len(done) == 1, "the kill came after both variants had finished (or before any)"
+    assert exited is None, f"the driver ended by itself (exit {exited}) before the kill"
+    assert len(done) == 1, "the kill came after both variants had finished"
     mtime = done[0].stat().st_mtime_ns
     code, summary = _sweep(sweep, out)
     statuses = {v["name"]: v["status"] for v in summary["variants"]}
