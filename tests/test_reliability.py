@@ -59,8 +59,9 @@ class _Run:
             self.lines.put(line)
         self.lines.put(None)  # end of output
 
-    def wait_for(self, text: str, timeout: float = 120) -> str:
-        deadline = time.monotonic() + timeout
+    def _collect(self, seconds: float, text: str | None = None) -> bool:
+        """Collect output for up to ``seconds`` or until it ends; True once a line holds ``text``."""
+        deadline = time.monotonic() + seconds
         while (left := deadline - time.monotonic()) > 0:
             try:
                 line = self.lines.get(timeout=left)
@@ -69,8 +70,13 @@ class _Run:
             if line is None:
                 break
             self.seen += line
-            if text in line:
-                return self.seen
+            if text is not None and text in line:
+                return True
+        return False
+
+    def wait_for(self, text: str, timeout: float = 120) -> str:
+        if self._collect(timeout, text):
+            return self.seen
         self.proc.kill()
         self.proc.wait(timeout=30)
         raise AssertionError(f"never saw {text!r} within {timeout} s; output:\n{self.seen}")
@@ -79,15 +85,7 @@ class _Run:
         """Send ``sig``, wait for the process to end, and return everything it printed."""
         self.proc.send_signal(sig)
         self.proc.wait(timeout=timeout)
-        deadline = time.monotonic() + 10
-        while (left := deadline - time.monotonic()) > 0:
-            try:
-                line = self.lines.get(timeout=left)
-            except queue.Empty:
-                break
-            if line is None:
-                break
-            self.seen += line
+        self._collect(10)
         return self.seen
 
 
