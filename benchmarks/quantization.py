@@ -3,12 +3,18 @@
     python benchmarks/quantization.py recipes/cm3_int8.yaml [--data ROOT] [--iterations 30]
         [--skip qat,nncf-ac] [--qat-epochs 3] [--json out.json] [--plot out.png]
 
-All variants start from the recipe's own FP32 export and use the recipe's calibration frames:
+All variants start from the recipe's own FP32 export and use the recipe's calibration frames;
+all but "float head" and the recipe quantize the head too, as the preset did before it kept it
+float:
 
   previous recipe   8-bit weights, percentile 99.99, bias correction (the shipped preset until
                     the ISA fix: it saturates on CPUs without VNNI)
+  half float        the previous recipe with what its budget kept in float when issue 23 was
+                    filed (the stem, blocks 0–13's expansion and projection, the classifier)
   7-bit             7-bit weights (exact on every x86-64), percentile 99.99, bias correction
   7-bit mse         + per-tensor MSE range search instead of one global percentile
+  7-bit mse head    + the classifier, its upsample and the ArgMax in float (the preset's default
+                    since: 8-bit logits tie at class boundaries)
   7-bit mse adaround  + AdaRound weight rounding (no bias correction: the rounding replaces it)
   7-bit mse qat     + quantization-aware fine-tuning (Adam, ``--qat-epochs`` on the train split)
   nncf ptq          NNCF's default post-training INT8 of the same ONNX graph
@@ -49,6 +55,15 @@ from cmsnet_export.steps import STEPS
 from cmsnet_export.variants import RecipeVariants
 
 PERCENTILE = {"method": "percentile", "percentile": 99.99}
+#: What the budget kept in float when issue 23 was filed: the stem, blocks 0–13's expansion and
+#: projection convs, the classifier (block 0 has no expansion: its conv.0 is the depthwise)
+HALF_FLOAT = [
+    "/model/backbone/stem/*",
+    "/model/backbone/blocks.0/conv/conv.1/*",
+    "/model/backbone/blocks.[1-9]/conv/conv.[02]/*",
+    "/model/backbone/blocks.1[0-3]/conv/conv.[02]/*",
+    "/model/classifier/Conv",
+]
 
 
 def main() -> None:
@@ -63,7 +78,18 @@ def main() -> None:
     parser.add_argument("--skip", default="", help="comma-separated variant keys to leave out")
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--plot", type=Path, default=None)
+    parser.add_argument(
+        "--from-json", type=Path, default=None, help="print the table and plot of a saved run"
+    )
+    parser.add_argument("--brief", action="store_true", help="the README's columns")
     args = parser.parse_args()
+    if args.from_json:
+        saved = json.loads(args.from_json.read_text())
+        print(f"{saved['setup']}\n")
+        _print_table(saved["rows"], args.brief)
+        if args.plot:
+            _plot(saved["rows"], args.plot)
+        return
     quiet_onnxruntime()
     with RecipeVariants.opened(args.recipe, args.data, "cmsnet-quant-bench-") as v:
         _run(v, args)
@@ -73,7 +99,7 @@ def _variants(recipe: QuantizeConfig, qat_epochs: int) -> dict[str, dict[str, An
     """key → (label, change to the recipe's quantize config); ``None`` change: not ours."""
     calibration = recipe.calibration
     pct, mse = (calibration.model_copy(update=u) for u in (PERCENTILE, {"method": "mse"}))
-    fixed = {"accuracy": None, "exclude": []}
+    fixed: dict[str, Any] = {"accuracy": None, "exclude": [], "float_head": False}
     qat = {
         "epochs": qat_epochs,
         "optimizer": "adam",
@@ -86,6 +112,16 @@ def _variants(recipe: QuantizeConfig, qat_epochs: int) -> dict[str, dict[str, An
             "label": "previous recipe (8-bit, percentile, bias corr.)",
             "change": {**fixed, "weight_bits": 8, "calibration": pct, "bias_correction": True},
         },
+        "issue23": {
+            "label": "half float (issue 23's artefact: 29 convs in float)",
+            "change": {
+                **fixed,
+                "weight_bits": 8,
+                "calibration": pct,
+                "bias_correction": True,
+                "exclude": HALF_FLOAT,
+            },
+        },
         "7bit": {
             "label": "7-bit, percentile, bias corr.",
             "change": {**fixed, "weight_bits": 7, "calibration": pct, "bias_correction": True},
@@ -93,6 +129,16 @@ def _variants(recipe: QuantizeConfig, qat_epochs: int) -> dict[str, dict[str, An
         "mse": {
             "label": "7-bit, mse, bias corr.",
             "change": {**fixed, "weight_bits": 7, "calibration": mse, "bias_correction": True},
+        },
+        "head": {
+            "label": "7-bit, mse, bias corr., float head",
+            "change": {
+                **fixed,
+                "weight_bits": 7,
+                "calibration": mse,
+                "bias_correction": True,
+                "float_head": True,
+            },
         },
         "adaround": {
             "label": "7-bit, mse, AdaRound",
@@ -131,6 +177,11 @@ def _run(v: RecipeVariants, args: argparse.Namespace) -> None:
     _, calib_images, _ = base.load(calib)
     val = base.load(base.data.split("val"))
     skip = set(filter(None, args.skip.split(",")))
+    header = (
+        f"{v.recipe.model.arrangement or ''} on {base.data.source}: {len(val[0])} val / "
+        f"{len(v.frames)} test frames, {len(calib)} calibration frames; {cpu_name()} "
+        f"(ISA {cpu_isa()['class']}), {args.threads} threads, {args.iterations} interleaved runs"
+    )
     built: dict[str, Path] = {}
     rows: dict[str, dict[str, Any]] = {}
     for key, spec in _variants(recipe_cfg, args.qat_epochs).items():
@@ -163,10 +214,12 @@ def _run(v: RecipeVariants, args: argparse.Namespace) -> None:
             )["exact"],
         }
         print(f"built {key} in {rows[key]['cpu_min']:.1f} CPU min", flush=True)
+        _save(args.json, header, rows)  # an hour's run keeps what it has if it dies later
     for split, frames in (("val", val), ("test", v.base.load(base.eval_frames))):
         scored = _score(fp32, built, frames, base.class_names, args.threads)
         for key, evaluation in scored.items():
             rows[key][split] = evaluation
+        _save(args.json, header, rows)
     rows_ok = {k: r for k, r in rows.items() if "failed" not in r}
     frame = calib_images[:1]
     for runtime, make in (("ort_ms", _ort), ("ov_ms", _openvino)):
@@ -186,17 +239,18 @@ def _run(v: RecipeVariants, args: argparse.Namespace) -> None:
         rows.setdefault("fp32", {"label": "FP32 (the export)"})[runtime] = timed.stats["fp32"][
             "p50_ms"
         ]
-    header = (
-        f"{v.recipe.model.arrangement or ''} on {base.data.source}: {len(val[0])} val / "
-        f"{len(v.frames)} test frames, {len(calib)} calibration frames; {cpu_name()} "
-        f"(ISA {cpu_isa()['class']}), {args.threads} threads, {args.iterations} interleaved runs"
-    )
     print(f"\n{header}\n")
     _print_table(rows)
-    if args.json:
-        args.json.write_text(json.dumps({"setup": header, "rows": rows}, indent=2))
+    _save(args.json, header, rows)
     if args.plot:
         _plot(rows, args.plot)
+
+
+def _save(path: Path | None, header: str, rows: dict[str, dict[str, Any]]) -> None:
+    if path is not None:
+        tmp = path.with_suffix(".part")
+        tmp.write_text(json.dumps({"setup": header, "rows": rows}, indent=2))
+        tmp.replace(path)
 
 
 def _ours(v: RecipeVariants, fp32: Path, key: str, config: QuantizeConfig) -> Path:
@@ -301,37 +355,45 @@ def _score(
 Columns = Callable[[dict[str, Any]], str]
 
 
-def _print_table(rows: dict[str, dict[str, Any]]) -> None:
-    def split(r: dict[str, Any], name: str) -> str:
+def _print_table(rows: dict[str, dict[str, Any]], brief: bool = False) -> None:
+    """The Markdown table; ``brief``: the columns the README shows (choose on val, read test)."""
+
+    def split(r: dict[str, Any], name: str) -> list[str]:
         s = r.get(name)
         if not s:
-            return "– | – | –"
-        return (
-            f"{s['miou_drop_pp']:.2f} | {s['worst_condition']} {s['worst_drop_pp']:.2f} | "
-            f"{100 * (s['pixel_agreement'] or 0):.2f}"
-        )
+            return ["–"] * 3
+        return [
+            f"{s['miou_drop_pp']:.2f}",
+            f"{s['worst_condition']} {s['worst_drop_pp']:.2f}",
+            f"{100 * (s['pixel_agreement'] or 0):.2f}",
+        ]
 
-    print(
-        "| variant | val drop pp | val worst condition pp | val agreement % | test drop pp | "
-        "test worst condition pp | test agreement % | convs in float | exact here | "
-        "ORT ms | OpenVINO ms | CPU min |"
-    )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for r in rows.values():
-        if "failed" in r:
-            print(f"| {r['label']} | failed: {r['failed']} |" + " |" * 10)
-            continue
-        cells = [
+    def cells(r: dict[str, Any]) -> list[str]:
+        return [
             r["label"],
-            split(r, "val"),
-            split(r, "test"),
+            *split(r, "val"),
+            *split(r, "test"),
             str(r.get("convs_in_float", "–")),
-            {True: "yes", False: "no"}.get(r.get("exact_here"), "–"),  # type: ignore[call-overload]
+            ("yes" if r["exact_here"] else "no") if "exact_here" in r else "–",
             f"{r['ort_ms']:.1f}" if "ort_ms" in r else "–",
             f"{r['ov_ms']:.1f}" if "ov_ms" in r else "–",
             f"{r['cpu_min']:.1f}" if "cpu_min" in r else "–",
         ]
-        print("| " + " | ".join(cells) + " |")
+
+    header = [
+        "variant", "val drop pp", "val worst condition pp", "val agreement %", "test drop pp",
+        "test worst condition pp", "test agreement %", "convs in float", "exact here", "ORT ms",
+        "OpenVINO ms", "CPU min",
+    ]  # fmt: skip
+    keep = [0, 3, 4, 5, 6, 7, 8, 9, 11] if brief else list(range(len(header)))
+    print("| " + " | ".join(header[i] for i in keep) + " |")
+    print("|" + "---|" * len(keep))
+    for r in rows.values():
+        if "failed" in r:
+            print(f"| {r['label']} | failed: {r['failed']} |" + " |" * (len(keep) - 2))
+            continue
+        row = cells(r)
+        print("| " + " | ".join(row[i] for i in keep) + " |")
 
 
 def _plot(rows: dict[str, dict[str, Any]], path: Path) -> None:
@@ -340,14 +402,17 @@ def _plot(rows: dict[str, dict[str, Any]], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for r in rows.values():
-        if "test" in r and "ort_ms" in r:
-            ax.scatter(r["ort_ms"], 100 * r["test"]["pixel_agreement"])
-            ax.annotate(r["label"], (r["ort_ms"], 100 * r["test"]["pixel_agreement"]), fontsize=7)
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    markers = "osD^v<>Pp*hX"
+    for i, r in enumerate(r for r in rows.values() if "test" in r and "ort_ms" in r):
+        ax.scatter(r["ort_ms"], 100 * r["test"]["pixel_agreement"], marker=markers[i % 12],
+                   s=60, label=r["label"])  # fmt: skip
+    if "ort_ms" in rows.get("fp32", {}):
+        ax.axvline(rows["fp32"]["ort_ms"], color="grey", linestyle="--", label="FP32 ONNX (ms)")
     ax.set_xlabel("ONNX Runtime batch-1 median ms (interleaved)")
     ax.set_ylabel("test pixel agreement with FP32 %")
     ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 

@@ -5,6 +5,13 @@ from __future__ import annotations
 import logging
 
 import onnxruntime
+from rich.text import Text
+
+
+def print_plain(message: str) -> None:
+    """The API's default log: the steps write rich markup for the CLI's console, which a plain
+    ``print`` would show as ``[bold yellow]…`` brackets."""
+    print(Text.from_markup(message).plain, flush=True)
 
 
 def quiet_onnxruntime() -> None:

@@ -216,6 +216,7 @@ _STAND_IN_ONLY: dict[str, Any] = {
     "accuracy": None,
     "exclude": [],
     "float_stem": None,
+    "float_head": None,
     "equalize": False,
     "bias_correction": False,
 }
@@ -226,7 +227,7 @@ def _implicit_int8_as_deployed(step: Step, where: str, target: Target) -> None:
     would make it compute another network than the FP32 graph + cache are refused."""
     for key, default in _STAND_IN_ONLY.items():
         value = getattr(step.config, key)
-        if value != default and not (key == "float_stem" and value is False):
+        if value != default and not (key in ("float_stem", "float_head") and value is False):
             raise ValueError(
                 f"{where}.quantize.{key}: target {target.name} builds INT8 implicitly from the "
                 "FP32 graph and the calibration cache (TensorRT picks each layer's precision), so "

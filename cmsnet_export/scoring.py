@@ -31,6 +31,7 @@ class Evaluation:
     frames: int
     frames_per_condition: dict[str, int] = field(default_factory=dict)
     agreement: float | None = None  # pixel agreement with the first predictor
+    agreement_per_condition: dict[str, float] = field(default_factory=dict)
     predictions: list[np.ndarray] = field(default_factory=list, repr=False)
     #: N×k×k: each frame's confusion matrix (the bootstrap resamples them, ``uncertainty``)
     frame_matrices: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 0)), repr=False)
@@ -88,18 +89,20 @@ def evaluate(
             bar.advance(task)
     pixels = max(1, int(labels[: len(frames)].size))
     tags = sorted({t for f in frames for t in f.tags})
+    frame_pixels = int(labels[0].size) if len(frames) else 1
+    masks = {t: np.array([t in f.tags for f in frames]) for t in tags}
     return {
         n: Evaluation(
             overall=scores(matrices[n].sum(axis=0), class_names, headline),
             per_condition={
-                t: scores(
-                    matrices[n][[t in f.tags for f in frames]].sum(axis=0), class_names, headline
-                )
-                for t in tags
+                t: scores(matrices[n][masks[t]].sum(axis=0), class_names, headline) for t in tags
             },
             frames=len(frames),
             frames_per_condition=dict(Counter(t for f in frames for t in f.tags)),
             agreement=int(agree[n].sum()) / pixels,
+            agreement_per_condition={
+                t: int(agree[n][m].sum()) / (int(m.sum()) * frame_pixels) for t, m in masks.items()
+            },
             predictions=kept[n],
             frame_matrices=matrices[n],
             frame_agreement=agree[n],

@@ -90,3 +90,35 @@ def test_miou_drop_in_percentage_points() -> None:
     assert miou_drop_pp(0.62, 0.6125) == pytest.approx(0.75)
     assert miou_drop_pp(0.5, 0.55) == pytest.approx(-5.0)  # a gain is a negative drop
     assert miou_drop_pp(None, 0.5) is None and miou_drop_pp(0.5, None) is None
+
+
+def test_pixel_agreement_per_condition_counts_only_that_conditions_frames() -> None:
+    """The issue's per-condition target (≥ 99.3 % in each) needs each condition's own share."""
+    from pathlib import Path
+
+    from cmsnet_export.data.kamino import Frame
+    from cmsnet_export.scoring import evaluate
+
+    frames = [
+        Frame(Path(f"{c}_{i}.json"), f"{c}_{i}.json", c, "paved", False, "test", c)
+        for c, i in (("day", 0), ("day", 1), ("night", 0))
+    ]
+    images = np.zeros((3, 2, 4, 3), np.uint8)
+    images[2] = 1  # the night frame: the candidate gets 3 of its 8 pixels wrong
+    labels = np.ones((3, 2, 4), np.int64)
+
+    def truth(batch: np.ndarray) -> np.ndarray:
+        return np.ones(batch.shape[:3], np.int64)
+
+    def candidate(batch: np.ndarray) -> np.ndarray:
+        out = truth(batch)
+        if batch.max() == 1:
+            out[0, 0, :3] = 0
+        return out
+
+    scored = evaluate({"truth": truth, "candidate": candidate}, frames, images, labels, NAMES,
+                      progress=False)  # fmt: skip
+    assert scored["candidate"].agreement == pytest.approx(21 / 24)
+    assert scored["candidate"].agreement_per_condition == {
+        "day": 1.0, "night": pytest.approx(5 / 8), "paved": pytest.approx(21 / 24)
+    }  # fmt: skip

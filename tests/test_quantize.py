@@ -34,6 +34,7 @@ from cmsnet_export.artefact_metadata import (
 from cmsnet_export.data.kamino import Frame, KaminoSet, normalise_batch
 from cmsnet_export.data.labelme import CLASSES
 from cmsnet_export.errors import RecipeError
+from cmsnet_export.log_setup import print_plain
 from cmsnet_export.quantization import (
     FrameReader,
     equalize,
@@ -270,6 +271,49 @@ def test_onnxruntime_preset_shrinks_the_file(tmp_path: Path, dataset: dict, mode
     assert producers.get(stem_node.input[0]) is None  # reads the float image directly
 
 
+def _head_chain(graph: onnx.ModelProto) -> list[str]:
+    """Op types from the last Conv to the labels, along each node's data input."""
+    producers = {o: n for n in graph.graph.node for o in n.output}
+    chain, node = [], producers[graph.graph.output[0].name]
+    while chain[-1:] != ["Conv"]:
+        chain.append(node.op_type)
+        node = producers.get(node.input[0])
+    return chain[::-1]
+
+
+def test_the_head_stays_in_float_where_the_preset_says(
+    tmp_path: Path, dataset: dict, models
+) -> None:
+    """8-bit logits tie at class boundaries: the classifier, its upsample and the ArgMax stay
+    float for onnxruntime and openvino (recorded with the reason), int8 when asked or for
+    tensorrt."""
+    for target, float_head, expected in (
+        ("onnxruntime", None, ["Conv", "Resize", "ArgMax"]),
+        ("openvino", None, ["Conv", "Resize", "ArgMax"]),
+        ("onnxruntime", False, None),
+        ("tensorrt", None, None),
+    ):
+        folder = tmp_path / f"{target}-{float_head}"
+        folder.mkdir()
+        ctx, result = _quantize(
+            folder, dataset, models["argmax"], target=target, float_head=float_head
+        )
+        graph = onnx.load(str(ctx.onnx_path))
+        head = [e for e in result.checks["excluded"] if e["reason"].startswith("float_head")]
+        if expected is None:
+            assert head == [], target
+            assert "QuantizeLinear" in _head_chain(graph), (target, _head_chain(graph))
+            continue
+        assert [e["op"] for e in head] == expected[::-1]
+        assert all(e["reason"] == f"float_head ({target} preset)" for e in head)
+        assert _head_chain(graph) == expected  # no Q/DQ from the classifier to the labels
+        classifier = next(n for n in graph.graph.node if n.name == head[-1]["node"])
+        float_weights = {
+            i.name for i in graph.graph.initializer if i.data_type == onnx.TensorProto.FLOAT
+        }
+        assert classifier.input[1] in float_weights
+
+
 def _ort_graph(path: Path, tmp_path: Path) -> onnx.ModelProto:
     """The graph ONNX Runtime executes, up to its hardware-specific layout rewrites."""
     options = ort.SessionOptions()
@@ -291,7 +335,7 @@ def test_nodes_kept_in_float_run_in_float_in_onnxruntime(
     # into QLinearConvs: the excluded nodes must reach the executed graph as float Convs
     executed = _ort_graph(ctx.onnx_path, tmp_path)
     float_convs = sorted(n.name for n in executed.graph.node if n.op_type == "Conv")
-    assert float_convs == sorted(["/backbone/stem/stem.0/Conv", *kept])
+    assert float_convs == sorted(["/backbone/stem/stem.0/Conv", "/classifier/Conv", *kept])
     assert any(n.op_type == "QLinearAdd" for n in executed.graph.node)  # neighbours stay int8
     quantized = [n for n in executed.graph.node if n.op_type == "QLinearConv"]
     assert len(quantized) == sum(
@@ -434,6 +478,7 @@ def test_accuracy_fallback_excludes_nodes_until_the_budget_holds(
         dataset,
         models["argmax"],
         exclude=["/backbone/*"],
+        float_head=False,
         accuracy={"max_miou_drop": 0.0, "max_excluded": 20, "method": "sqnr"},
     )
     accuracy = result.checks["accuracy"]
@@ -665,7 +710,7 @@ def test_with_confidence_a_bound_must_hold_at_the_intervals_end(
 
 
 def test_too_few_sequences_and_a_shared_sequence_warn_in_bold(
-    tmp_path: Path, dataset: dict, models
+    tmp_path: Path, dataset: dict, models, capsys: pytest.CaptureFixture[str]
 ) -> None:
     result, logged = _budget(tmp_path, dataset, models, "few", {})
     fitted = result.checks["accuracy"]["fitted"]
@@ -678,6 +723,13 @@ def test_too_few_sequences_and_a_shared_sequence_warn_in_bold(
         "day 1, evening 1, night 1, unpaved 3."
     )
     assert f"[bold yellow]warning: {fitted['warnings'][0]}[/bold yellow]" in logged
+    capsys.readouterr()
+    print_plain(
+        logged[logged.index(f"[bold yellow]warning: {fitted['warnings'][0]}[/bold yellow]")]
+    )
+    assert (
+        capsys.readouterr().out == f"warning: {fitted['warnings'][0]}\n"
+    )  # the API's log: no markup
     shown = budget_table({"steps": [{"checks": result.checks}]})[2]  # report.md/html's
     assert shown[:2] == fitted["warnings"]
     assert shown[2].startswith("The budget was reported on 3 test frames from only 3 sequence")

@@ -18,6 +18,7 @@ import shutil
 from pathlib import Path
 
 from ..errors import CmsnetError
+from ..log_setup import print_plain
 from ..recipe import Recipe, load_recipe
 from .build import Log, build
 from .publish import clean_stale, output_lock, put_in_place, resume_folder, sigterm_as_interrupt
@@ -28,7 +29,7 @@ def run_recipe(
     path: str | Path,
     data_root: Path | None = None,
     out_dir: Path | None = None,
-    log: Log = print,
+    log: Log = print_plain,
 ) -> Path:
     """Run the recipe at ``path``; returns the finished artefact folder."""
     recipe, recipe_sha = load_recipe(path)

@@ -76,6 +76,7 @@ def measure_accuracy(
         "miou_headline_drop_pp": miou_drop_pp(ref.overall.miou_headline, art.overall.miou_headline),
         "per_condition_drop_pp": condition_drops(ref, art),
         "pixel_agreement": art.agreement,
+        "per_condition_agreement": art.agreement_per_condition,
         "intervals": paired_intervals(counts, iv.confidence, iv.resamples, iv.seed),
         # what compare needs to pair two reports: the per-sequence confusion matrices
         "bootstrap": counts.to_dict(),

@@ -19,6 +19,7 @@ from ..data.sample import builtin_sample, resolve_data
 from ..deploy.targets import get_target
 from ..errors import CmsnetError
 from ..latency import peak_rss_mb
+from ..log_setup import print_plain
 from ..models import arrangement, count_macs
 from ..models.cmsnet import DEFAULT_INPUT
 from ..recipe import ModelRef, Recipe
@@ -74,7 +75,7 @@ def load_model(ref: ModelRef) -> Checkpoint:
     return checkpoint
 
 
-def build_context(recipe: Recipe, workdir: Path, log: Log = print) -> StepContext:
+def build_context(recipe: Recipe, workdir: Path, log: Log = print_plain) -> StepContext:
     """Checkpoint, data and eval frames of a recipe, ready for its steps (benchmarks use it too)."""
     checkpoint = load_model(recipe.model)
     input_size = checkpoint.config.input_size

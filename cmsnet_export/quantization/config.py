@@ -116,6 +116,13 @@ class QuantizeConfig(StepConfig):
         "the target's default: yes for onnxruntime (its int8 kernel on 3 input channels took "
         "3.1 ms vs 1.6 ms float for CM3's stem on this CPU), no for tensorrt/openvino",
     )
+    float_head: bool | None = Field(
+        None,
+        description="keep the classifier conv and what follows it (the upsample, ArgMax/Softmax) "
+        "in float. None: the target's default: yes for onnxruntime/openvino (8-bit logits tie at "
+        "class boundaries and an 8-bit upsample spreads the ties over the frame: on CM3, val "
+        "agreement 99.39 % → 99.50 %, for one 1×1 conv at 1/16 of the input), no for tensorrt",
+    )
     target: Literal["onnxruntime", "tensorrt", "openvino"] = "onnxruntime"
     accuracy: AccuracyConfig | None = None
     equalize: bool = Field(False, description="cross-layer equalization before calibration")

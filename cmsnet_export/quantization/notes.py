@@ -30,10 +30,13 @@ def rounded_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def exclusion_list(
-    config: QuantizeConfig, node_names: list[str], stem: list[str], auto: list[dict[str, Any]]
+    config: QuantizeConfig,
+    node_names: list[str],
+    preset_float: list[dict[str, str]],
+    auto: list[dict[str, Any]],
 ) -> list[dict[str, Any]]:
-    """Every node kept in float and the reason: the recipe's patterns, the preset's float stem,
-    then the budget's choices with the SQNR (and drop-one gain) that chose them."""
+    """Every node kept in float and the reason: the recipe's patterns, the preset's float stem
+    and head, then the budget's choices with the SQNR (and drop-one gain) that chose them."""
     return (
         [
             {
@@ -43,10 +46,7 @@ def exclusion_list(
             }
             for p in config.exclude
         ]
-        + [
-            {"node": n, "op": "Conv", "reason": f"float_stem ({config.target} preset)"}
-            for n in stem
-        ]
+        + preset_float
         + [
             {
                 "node": a["node"],

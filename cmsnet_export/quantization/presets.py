@@ -1,12 +1,13 @@
 """Target presets: what each runtime needs of an int8 QDQ graph, as ``quantize_static`` arguments.
 
 - ``onnxruntime``: int8 weights stored as int8 initializers (the file shrinks ~4×), per-channel,
-  onnxruntime's own defaults otherwise (asymmetric activations).
+  onnxruntime's own defaults otherwise (asymmetric activations); the RGB stem and the head (the
+  classifier, its upsample and ArgMax) in float.
 - ``tensorrt``: symmetric int8 activations and weights (TensorRT rejects non-zero zero points),
   one Q→DQ pair per consumer, weights kept in float behind their own Q→DQ pair, float biases,
   Q/DQ on the residual Add inputs, nothing quantized at the Softmax/ArgMax, opset ≥ 13
   (per-channel DQ needs the ``axis`` attribute).
-- ``openvino``: QDQ with symmetric int8 weights (what its int8 kernels use).
+- ``openvino``: QDQ with symmetric int8 weights (what its int8 kernels use), the head in float.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ class TargetPreset:
     weight_symmetric: bool
     extra_options: dict[str, Any] = field(default_factory=dict)
     float_stem: bool = False
+    float_head: bool = False
     weight_bits: int = 8
     per_channel: bool = True
 
@@ -75,6 +77,7 @@ def resolve_preset(config: QuantizeConfig, opset: int) -> TargetPreset:
                 "QDQOpTypePerChannelSupportToAxis": {"Conv": 0, "ConvTranspose": 1},
             },
             float_stem=bool(config.float_stem),
+            float_head=bool(config.float_head),
             weight_bits=config.weight_bits or 8,
             per_channel=config.per_channel,
         )
@@ -92,6 +95,7 @@ def resolve_preset(config: QuantizeConfig, opset: int) -> TargetPreset:
         float_stem=(
             config.float_stem if config.float_stem is not None else config.target == "onnxruntime"
         ),
+        float_head=config.float_head if config.float_head is not None else True,
         weight_bits=config.weight_bits or 7,
         per_channel=config.per_channel,
     )

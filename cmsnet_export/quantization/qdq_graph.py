@@ -1,4 +1,4 @@
-"""Facts about QDQ graphs and the graphs they are made from: node matching, the stem, the
+"""Facts about QDQ graphs and the graphs they are made from: node matching, the stem, the head, the
 scales a QDQ graph carries, the opsets it declares."""
 
 from __future__ import annotations
@@ -85,6 +85,21 @@ def stem_convs(model: onnx.ModelProto, max_channels: int = 4) -> list[str]:
         and inits[n.input[1]].dims[1] <= max_channels
         and all(a.name != "group" or a.i == 1 for a in n.attribute)
     ]
+
+
+def head_nodes(model: onnx.ModelProto) -> list[tuple[str, str]]:
+    """(name, op) of the last conv and what follows it to each output along the data input:
+    the classifier, the upsample to the input size, the ArgMax or Softmax."""
+    producer = {out: n for n in model.graph.node for out in n.output}
+    found: list[tuple[str, str]] = []
+    for output in model.graph.output:
+        node = producer.get(output.name)
+        while node is not None and (node.name, node.op_type) not in found:
+            found.append((node.name, node.op_type))
+            if node.op_type in ("Conv", "ConvTranspose", "Gemm", "MatMul"):
+                break
+            node = producer.get(node.input[0]) if node.input else None
+    return found
 
 
 def match_nodes(patterns: list[str], names: list[str]) -> tuple[list[str], list[str]]:

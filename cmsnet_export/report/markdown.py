@@ -215,8 +215,8 @@ def accounting_sentence(acc: Mapping[str, Any]) -> str:
 
 
 def condition_rows(acc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
-    """Per condition: frames, sequences, mIoU of both, the drop with its interval and the
-    classes counted (shared by report.md and report.html)."""
+    """Per condition: frames, sequences, mIoU of both, the drop with its interval, the share of
+    pixels labelled as the reference labels them and the classes counted (shared by report.md and report.html)."""
     iv = acc.get("intervals") or {}
     drops_iv = iv.get("per_condition_drop_pp") or {}
     units = iv.get("units_per_condition") or {}
@@ -228,6 +228,7 @@ def condition_rows(acc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
             pct(ref_s.get("miou")),
             pct(((acc["artifact"].get("per_condition") or {}).get(tag) or {}).get("miou")),
             pp_interval((acc.get("per_condition_drop_pp") or {}).get(tag), drops_iv.get(tag)),
+            pct((acc.get("per_condition_agreement") or {}).get(tag), 2),
             classes_counted(ref_s),
         ]
         for tag, ref_s in (acc["reference"].get("per_condition") or {}).items()
@@ -239,6 +240,7 @@ def condition_rows(acc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
         "reference",
         "artifact",
         "drop",
+        "pixel agreement %",
         "classes counted",
     ]
     return header, rows

@@ -51,6 +51,7 @@ from ..quantization.presets import TargetPreset, resolve_preset
 from ..quantization.qat import quantization_aware_training
 from ..quantization.qdq_graph import (
     drop_unused_opsets,
+    head_nodes,
     match_nodes,
     opset_version,
     qdq_summary,
@@ -128,9 +129,10 @@ def _apply(config: QuantizeConfig, ctx: StepContext, source: Path, tmp: Path) ->
         graph.corrections = {}
     act, wts = _sensitivity(config, ctx, graph, quantizer, checks)
     auto = _accuracy(config, ctx, source, fit, graph, quantizer, act, wts, checks)
-    checks["excluded"] = exclusion_list(config, graph.node_names, graph.stem, auto)
+    checks["excluded"] = exclusion_list(config, graph.node_names, graph.preset_float, auto)
     _finish(config, ctx, out, source, len(calib_frames), graph, preset, checks)
-    kept_nodes = [n for n in graph.excluded if n not in graph.stem] + [a["node"] for a in auto]
+    by_preset = {k["node"] for k in graph.preset_float}
+    kept_nodes = [n for n in graph.excluded if n not in by_preset] + [a["node"] for a in auto]
     if kept_nodes:
         checks["float_island_cost"] = _island_cost(ctx, graph, quantizer, out, kept_nodes)
     float_onnx = ctx.float_onnx_path or source
@@ -178,8 +180,8 @@ class _FloatGraph:
     model: onnx.ModelProto  # pre-processed (+ equalized)
     reader: FrameReader
     node_names: list[str]
-    stem: list[str]  # kept in float by the preset
-    excluded: list[str]  # quantize.exclude's nodes, then the stem
+    preset_float: list[dict[str, str]]  # node, op, reason: kept in float by the preset
+    excluded: list[str]  # quantize.exclude's nodes, then the preset's
     quantized_nodes: list[onnx.NodeProto]
     corrections: dict[str, np.ndarray] = field(default_factory=dict)
 
@@ -208,12 +210,21 @@ def _prepare(
             f"quantize.exclude: {', '.join(map(repr, unused))} match(es) no node of the graph "
             f"(node names look like {node_names[0]!r})"
         )
-    stem = [n for n in stem_convs(model) if n not in excluded] if preset.float_stem else []
-    excluded += stem
+    preset_float = [
+        {"node": n, "op": op, "reason": f"{option} ({config.target} preset)"}
+        for option, on, nodes in (
+            ("float_stem", preset.float_stem, [(n, "Conv") for n in stem_convs(model)]),
+            ("float_head", preset.float_head, head_nodes(model)),
+        )
+        if on
+        for n, op in nodes
+        if n not in excluded and op in preset.op_types
+    ]
+    excluded += [k["node"] for k in preset_float]
     quantized_nodes = [
         n for n in model.graph.node if n.op_type in preset.op_types and n.name not in excluded
     ]
-    graph = _FloatGraph(model, reader, node_names, stem, excluded, quantized_nodes)
+    graph = _FloatGraph(model, reader, node_names, preset_float, excluded, quantized_nodes)
     if config.bias_correction:
         graph.corrections = _bias_corrections(config, ctx, graph, preset, checks)
     return graph
@@ -380,7 +391,7 @@ def _island_cost(
     on TensorRT a full-precision layer with reformats: worth knowing before accepting one.
     """
     full = quantizer.tmp / "fully_int8.onnx"
-    quantizer.quantize(graph.stem, out=full)
+    quantizer.quantize([k["node"] for k in graph.preset_float], out=full)
     metadata = read_metadata(out)
     predictors = {
         "artifact": OrtPredictor(out, threads=ctx.threads, metadata=metadata),

@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from ..log_setup import print_plain
 from ..pipeline.build import Log
 from ..pipeline.publish import output_lock, sigterm_as_interrupt
 from ..report.compare import Constraints
@@ -24,7 +25,7 @@ def run_sweep(
     max_parallel: int | None = None,
     constraints: Constraints | None = None,
     allow_mixed: bool = False,
-    log: Log = print,
+    log: Log = print_plain,
     data: Path | None = None,
 ) -> dict[str, Any]:
     """Validate every variant, run the unfinished ones, write OUT/sweep-NAME/sweep.{json,md,html}.
