@@ -24,12 +24,12 @@ steps:
       # measured (val, fully int8, 32 frames): without bias correction the drop is 0.26 pp and
       # rain's 1.54 pp
       bias_correction: true
-      # weights on 7 bits (the preset's default): exact on every x86-64 CPU, VNNI or not. The
-      # preset keeps the RGB stem and the head (classifier, upsample, ArgMax) in float: with the
-      # head int8, val agreement 99.39 %, rain 1.42 pp; with it float 99.505 %, rain 0.60 pp
-      # (docs/quantization.md, measured 2026-12-22)
+      # weights on 7 bits (the preset's default): exact on every x86-64 CPU, VNNI or not
       target: onnxruntime
-      # the budget is the last resort: int8 but for the stem and the head holds it on val (above)
+      # the budget is the last resort: fully int8 holds it on val (above). On the previous
+      # 240-frame sample, 99.5 %
+      # agreement took 6 nodes in float (4 convs), which ran 16 % slower than the same graph
+      # fully int8 (interleaved, 30 runs): the agreement bound is 99 %
       accuracy: {split: val, max_miou_drop: 0.3, max_condition_drop: 1.5, min_pixel_agreement: 0.99, max_excluded: 60, batch: 6}
 report:
   # timing stops once the speedup's 95 % interval is within ±3 % (docs/timing.md), at most 200

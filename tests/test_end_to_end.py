@@ -269,6 +269,7 @@ def test_float_islands_compute_float_in_onnxruntime_and_openvino(
     kept = [
         node
         for e in _step(report, "quantize")["checks"]["excluded"]
+        if not e["reason"].startswith("float_head")  # the head ends the graph in float: no Q after
         for node in ([e["node"]] if "node" in e else e["nodes"])
     ]
     islands = _islands(model, kept)
@@ -325,9 +326,10 @@ def test_verify_fails_on_an_artefact_that_no_longer_scores_its_report(
     folder = tmp_path / "tampered"
     shutil.copytree(source, folder)
     model = onnx.load(str(folder / report["artifact"]))
-    bias = next(i for i in model.graph.initializer if i.name == "model.classifier.bias_quantized")
+    # int32 behind a DQ where the classifier is int8, float where the preset keeps the head float
+    bias = next(i for i in model.graph.initializer if i.name.startswith("model.classifier.bias"))
     values = onnx.numpy_helper.to_array(bias).copy()
-    values[0] = np.iinfo(np.int32).max // 2  # every pixel becomes background
+    values[0] = np.iinfo(np.int32).max // 2 if values.dtype == np.int32 else 1e6  # all background
     bias.CopyFrom(onnx.numpy_helper.from_array(values, bias.name))
     onnx.save(model, str(folder / report["artifact"]))
     digest = sha256(folder / report["artifact"])
