@@ -120,8 +120,8 @@ class QuantizeConfig(StepConfig):
         None,
         description="keep the classifier conv and what follows it (the upsample, ArgMax/Softmax) "
         "in float. None: the target's default: yes for onnxruntime/openvino (8-bit logits tie at "
-        "class boundaries and an 8-bit upsample spreads the ties over the frame: on CM3, val "
-        "agreement 99.39 % → 99.50 %, for one 1×1 conv at 1/16 of the input), no for tensorrt",
+        "class boundaries, and an 8-bit upsample rounds them again: CM3 on the built-in sample's "
+        "50 val frames, AMD EPYC AVX2, agreement 99.39 % → 99.50 %), no for tensorrt",
     )
     target: Literal["onnxruntime", "tensorrt", "openvino"] = "onnxruntime"
     accuracy: AccuracyConfig | None = None

@@ -1,5 +1,5 @@
-"""Facts about QDQ graphs and the graphs they are made from: node matching, the stem, the head, the
-scales a QDQ graph carries, the opsets it declares."""
+"""Facts about QDQ graphs and the graphs they are made from: node matching, the stem, the head,
+the scales a QDQ graph carries, the opsets it declares."""
 
 from __future__ import annotations
 

@@ -216,7 +216,8 @@ def accounting_sentence(acc: Mapping[str, Any]) -> str:
 
 def condition_rows(acc: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
     """Per condition: frames, sequences, mIoU of both, the drop with its interval, the share of
-    pixels labelled as the reference labels them and the classes counted (shared by report.md and report.html)."""
+    pixels labelled as the reference labels them and the classes counted (shared by report.md
+    and report.html)."""
     iv = acc.get("intervals") or {}
     drops_iv = iv.get("per_condition_drop_pp") or {}
     units = iv.get("units_per_condition") or {}
