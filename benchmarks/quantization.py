@@ -82,6 +82,14 @@ def main() -> None:
         "--from-json", type=Path, default=None, help="print the table and plot of a saved run"
     )
     parser.add_argument("--brief", action="store_true", help="the README's columns")
+    parser.add_argument(
+        "--variants",
+        type=json.loads,
+        default=None,
+        help='instead of the rows above, JSON {"key": change to the recipe\'s quantize config}, '
+        'e.g. \'{"32 frames": {"calibration": {"frames": 32}}}\' (no budget unless the change '
+        "sets accuracy, merged into the recipe's)",
+    )
     args = parser.parse_args()
     if args.from_json:
         saved = json.loads(args.from_json.read_text())
@@ -166,6 +174,20 @@ def _variants(recipe: QuantizeConfig, qat_epochs: int) -> dict[str, dict[str, An
     }
 
 
+def _custom(recipe: QuantizeConfig, changes: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """``--variants``: each change merged into the recipe's quantize config one level deep
+    (``calibration`` and ``accuracy`` keep the recipe's other fields); no budget unless set."""
+    base = recipe.model_dump()
+    out = {}
+    for key, change in changes.items():
+        merged = {"accuracy": None} | {
+            k: (base[k] or {}) | v if k in ("calibration", "accuracy") else v
+            for k, v in change.items()
+        }
+        out[key] = {"label": key, "change": merged}
+    return out
+
+
 def _run(v: RecipeVariants, args: argparse.Namespace) -> None:
     base = v.base
     recipe_cfg = v.steps["quantize"]
@@ -184,7 +206,12 @@ def _run(v: RecipeVariants, args: argparse.Namespace) -> None:
     )
     built: dict[str, Path] = {}
     rows: dict[str, dict[str, Any]] = {}
-    for key, spec in _variants(recipe_cfg, args.qat_epochs).items():
+    variants = (
+        _custom(recipe_cfg, args.variants)
+        if args.variants
+        else _variants(recipe_cfg, args.qat_epochs)
+    )
+    for key, spec in variants.items():
         if key in skip:
             continue
         started = time.process_time()
@@ -348,6 +375,7 @@ def _score(
             "worst_condition": condition,
             "worst_drop_pp": worst,
             "pixel_agreement": ev.agreement,
+            "agreement_per_condition": ev.agreement_per_condition,
         }
     return out
 
@@ -361,11 +389,14 @@ def _print_table(rows: dict[str, dict[str, Any]], brief: bool = False) -> None:
     def split(r: dict[str, Any], name: str) -> list[str]:
         s = r.get(name)
         if not s:
-            return ["–"] * 3
+            return ["–"] * 4
+        per_tag = s.get("agreement_per_condition")  # runs before 2026-12-22's second: none
+        lowest = min(per_tag, key=per_tag.get) if per_tag else None
         return [
             f"{s['miou_drop_pp']:.2f}",
             f"{s['worst_condition']} {s['worst_drop_pp']:.2f}",
             f"{100 * (s['pixel_agreement'] or 0):.2f}",
+            f"{lowest} {100 * per_tag[lowest]:.2f}" if lowest else "–",
         ]
 
     def cells(r: dict[str, Any]) -> list[str]:
@@ -381,11 +412,12 @@ def _print_table(rows: dict[str, dict[str, Any]], brief: bool = False) -> None:
         ]
 
     header = [
-        "variant", "val drop pp", "val worst condition pp", "val agreement %", "test drop pp",
-        "test worst condition pp", "test agreement %", "convs in float", "exact here", "ORT ms",
-        "OpenVINO ms", "CPU min",
+        "variant", "val drop pp", "val worst condition pp", "val agreement %",
+        "val lowest condition agreement %", "test drop pp", "test worst condition pp",
+        "test agreement %", "test lowest condition agreement %", "convs in float", "exact here",
+        "ORT ms", "OpenVINO ms", "CPU min",
     ]  # fmt: skip
-    keep = [0, 3, 4, 5, 6, 7, 8, 9, 11] if brief else list(range(len(header)))
+    keep = [0, 3, 5, 6, 7, 9, 10, 11, 13] if brief else list(range(len(header)))
     print("| " + " | ".join(header[i] for i in keep) + " |")
     print("|" + "---|" * len(keep))
     for r in rows.values():

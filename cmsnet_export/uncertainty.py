@@ -173,11 +173,16 @@ class Counts:
             w[:, members] = counts * (n / m)
         return w
 
-    def _summed(self, role: str, w: np.ndarray, tag: str | None) -> np.ndarray:
-        k = len(self.class_names)
+    def _cells(self, w: np.ndarray, tag: str | None) -> np.ndarray:
+        """Each cell's weight in each resample; zero for cells without ``tag``, given one."""
         cells = w[:, self.cell_unit]
         if tag is not None:
             cells = cells * np.array([tag in tags for tags in self.cell_tags])
+        return cells
+
+    def _summed(self, role: str, w: np.ndarray, tag: str | None) -> np.ndarray:
+        k = len(self.class_names)
+        cells = self._cells(w, tag)
         return (cells @ self.matrices[role].reshape(-1, k * k)).reshape(-1, k, k)
 
     def miou(
@@ -187,10 +192,11 @@ class Counts:
         mask = np.array([c in self.headline for c in self.class_names]) if headline else None
         return mean_iou(self._summed(role, w, tag), mask)
 
-    def agreement(self, w: np.ndarray) -> np.ndarray:
-        """Share of pixels the artefact labels as the reference does, in each resample."""
+    def agreement(self, w: np.ndarray, tag: str | None = None) -> np.ndarray:
+        """Share of pixels the artefact labels as the reference does, in each resample (of
+        ``tag``'s frames only, given one)."""
         assert self.agree is not None
-        cells = w[:, self.cell_unit]
+        cells = self._cells(w, tag)
         return (cells @ self.agree) / np.maximum(cells @ self.cell_pixels, 1)
 
     # -- report.json --------------------------------------------------------------------------
@@ -288,8 +294,8 @@ class PairedFigures:
     def miou(self, role: str) -> np.ndarray:
         return self.counts.miou(role, self.w)
 
-    def agreement(self) -> np.ndarray:
-        return self.counts.agreement(self.w)
+    def agreement(self, tag: str | None = None) -> np.ndarray:
+        return self.counts.agreement(self.w, tag)
 
 
 def paired_intervals(
@@ -315,6 +321,11 @@ def paired_intervals(
             _interval(figures.agreement(), overall, confidence)
             if counts.agree is not None
             else None
+        ),
+        "per_condition_agreement": (
+            {tag: _interval(figures.agreement(tag), n, confidence) for tag, n in per_tag.items()}
+            if counts.agree is not None
+            else {}
         ),
     }
 

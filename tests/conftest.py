@@ -9,6 +9,19 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
+#: Test modules that start Ray clusters: one worker runs them one after the other, as two Ray
+#: heads on one machine may find each other's address file.
+RAY_MODULES = {"test_cluster", "test_sweep"}
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """One xdist group per test module (``--dist loadgroup``): a module's module-scoped fixtures
+    (quantized CM3s, trained checkpoints) are built once, by the worker that runs the module."""
+    for item in items:
+        module = item.module.__name__ if item.module else item.nodeid
+        group = "ray" if module in RAY_MODULES else module
+        item.add_marker(pytest.mark.xdist_group(group))
+
 
 @pytest.fixture(scope="session")
 def kamino_root() -> Path:

@@ -513,6 +513,10 @@ KNOBS = {
         {"max_miou_drop": 100.0, "min_pixel_agreement": 0.9999},
         lambda r: r["pixel_agreement"] < 0.9999,
     ),
+    "min_condition_agreement": (
+        {"max_miou_drop": 100.0, "min_condition_agreement": 0.9999},
+        lambda r: r["lowest_condition_agreement"] < 0.9999,
+    ),
     "drop_one": ({"max_miou_drop": 0.0, "method": "drop_one"}, lambda r: r["miou_drop_pp"] > 0.0),
     "frames": ({"max_miou_drop": 0.0, "frames": 2}, lambda r: r["miou_drop_pp"] > 0.0),
 }
@@ -542,6 +546,11 @@ def test_each_budget_knob_binds_and_the_fallback_keeps_nodes_until_it_holds(
         assert all("drop-one gain" in e["reason"] and "drop_pp_alone" in e for e in auto)
         gains = [e["drop_pp_alone"] for e in auto]
         assert gains == sorted(gains)  # the measured best first
+    if knob == "min_condition_agreement":  # report.md/html name the condition that bound
+        lowest = min(fitted["per_condition_agreement"].items(), key=lambda a: a[1])
+        assert lowest[0] == rounds[-1]["lowest_agreement_condition"]
+        row = budget_table({"steps": [{"checks": result.checks}]})[1][0]
+        assert row[-2].startswith(f"{lowest[0]} ") and row[-1] == "yes"
     if knob == "frames":
         assert fitted["frames"] == [val[0], val[-1]]  # 2 frames spread over the split
     else:

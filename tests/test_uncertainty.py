@@ -102,6 +102,21 @@ def test_identical_predictors_have_a_zero_width_drop_and_ties() -> None:
     assert difference(counts, elsewhere, "miou") is None  # other frames: no pairing
 
 
+def test_each_conditions_agreement_has_its_own_interval() -> None:
+    """Only rain's frames relabelled: rain's agreement interval lies below 1 and holds its
+    measured share; the other conditions' are exactly 1, whatever the overall figure says."""
+    frames = _frames(12, 3)
+    flip = np.array([0.1 if f.condition == "rain" else 0.0 for f in frames])
+    counts = _pair(frames, np.random.default_rng(3), flip)
+    iv = paired_intervals(counts)["per_condition_agreement"]
+    assert all(iv[c] == (1.0, 1.0) for c in ("day", "evening", "night"))
+    rain = [c for c, tags in enumerate(counts.cell_tags) if "rain" in tags]
+    measured = counts.agree[rain].sum() / counts.cell_pixels[rain].sum()
+    assert iv["rain"][0] <= measured <= iv["rain"][1] < 1.0
+    ones = np.ones((1, len(counts.units)))
+    assert counts.agreement(ones, "rain")[0] == pytest.approx(measured)
+
+
 def test_one_sequence_gives_no_interval() -> None:
     """Resampling one sequence would always redraw it: a zero-width interval that is a lie."""
     frames = _frames(5, 3)  # day holds sequences 0 and 4; evening, night and rain one each

@@ -121,6 +121,7 @@ class _Measured:
     drop: float
     conditions: dict[str, float]
     agreement: float
+    condition_agreements: dict[str, float]
     intervals: dict[str, Any]
     confidence: float | None
 
@@ -144,6 +145,7 @@ class _Measured:
             drop=_drop_pp(reference.overall, current.overall),
             conditions={t: d for t, d in drops.items() if d is not None},
             agreement=sum(agree) / max(1, int(counts.cell_pixels.sum())),
+            condition_agreements=_per_condition(split.frames, agree, reference.predictions),
             intervals=paired_intervals(counts, confidence or CONFIDENCE),
             confidence=confidence,
         )
@@ -165,6 +167,17 @@ class _Measured:
     def agreement_bound(self) -> float:
         return self._end(self.agreement, self.intervals["pixel_agreement"], upper=False)
 
+    def condition_agreement_bounds(self) -> dict[str, float]:
+        per_tag = self.intervals["per_condition_agreement"]
+        return {
+            t: self._end(a, per_tag.get(t), upper=False)
+            for t, a in self.condition_agreements.items()
+        }
+
+    def lowest_agreement(self) -> tuple[str, float]:
+        """The condition whose measured pixel agreement is lowest (``none`` without conditions)."""
+        return _lowest(self.condition_agreements)
+
     def worst(self) -> tuple[str, float]:
         """The condition whose measured drop is largest (``none`` without conditions)."""
         return _largest(self.conditions)
@@ -183,8 +196,26 @@ class _Measured:
         return f"{what} {fmt(point)}, {end} end of its {self.confidence:.0%} interval {fmt(bound)}"
 
 
+def _per_condition(
+    frames: list[Frame], agree: list[int], predictions: list[np.ndarray]
+) -> dict[str, float]:
+    """Each condition's share of pixels labelled as the float graph does, from each frame's
+    count (the int8 graph is scored alone: its Evaluation has no reference to agree with)."""
+    same: dict[str, int] = {}
+    pixels: dict[str, int] = {}
+    for frame, a, p in zip(frames, agree, predictions, strict=True):
+        for tag in frame.tags:
+            same[tag] = same.get(tag, 0) + a
+            pixels[tag] = pixels.get(tag, 0) + p.size
+    return {t: same[t] / pixels[t] for t in sorted(same)}
+
+
 def _largest(drops: dict[str, float]) -> tuple[str, float]:
     return max(drops.items(), key=lambda d: d[1], default=("none", 0.0))
+
+
+def _lowest(agreements: dict[str, float]) -> tuple[str, float]:
+    return min(agreements.items(), key=lambda a: a[1], default=("none", 1.0))
 
 
 def _violations(acc: AccuracyConfig, m: _Measured) -> list[str]:
@@ -200,6 +231,12 @@ def _violations(acc: AccuracyConfig, m: _Measured) -> list[str]:
     if acc.min_pixel_agreement is not None and m.agreement_bound < acc.min_pixel_agreement:
         agreement = m.worded("pixel agreement", m.agreement, m.agreement_bound, "%")
         out.append(f"{agreement} < {acc.min_pixel_agreement:.2%}")
+    if acc.min_condition_agreement is not None:
+        tag, bound = _lowest(m.condition_agreement_bounds())
+        if bound < acc.min_condition_agreement:
+            point = m.condition_agreements[tag]
+            agreement = m.worded(f"{tag} pixel agreement", point, bound, "%")
+            out.append(f"{agreement} < {acc.min_condition_agreement:.2%}")
     return out
 
 
@@ -233,12 +270,15 @@ def _frame_warnings(acc: AccuracyConfig, split: _Split, role: str) -> list[str]:
 
 def _round_record(excluded: int, m: _Measured) -> dict[str, Any]:
     tag, worst = m.worst()
+    low_tag, low = m.lowest_agreement()
     record: dict[str, Any] = {
         "excluded": excluded,
         "miou_drop_pp": m.drop,
         "worst_condition": tag,
         "worst_condition_drop_pp": worst,
         "pixel_agreement": m.agreement,
+        "lowest_agreement_condition": low_tag,
+        "lowest_condition_agreement": low,
     }
     if m.confidence is not None:  # what the verdict took
         bound_tag, bound = m.worst_bound()
@@ -262,7 +302,8 @@ def _log_round(ctx: StepContext, i: int, record: dict[str, Any], added: int) -> 
         f"quantize: budget round {i}: {record['excluded']} node(s) kept in float (+{added}), "
         f"mIoU drop {record['miou_drop_pp']:.3f} pp{upper}, worst condition "
         f"{record['worst_condition']} {record['worst_condition_drop_pp']:.3f} pp, "
-        f"pixel agreement {100 * record['pixel_agreement']:.3f} %"
+        f"pixel agreement {100 * record['pixel_agreement']:.3f} % (lowest: "
+        f"{record['lowest_agreement_condition']} {100 * record['lowest_condition_agreement']:.3f} %)"
     )
 
 
@@ -289,6 +330,7 @@ def _split_record(
         "per_condition_drop_pp": {t: rounded(d) for t, d in m.conditions.items()},
         "worst_condition": {"condition": tag, "drop_pp": worst},
         "pixel_agreement": m.agreement,
+        "per_condition_agreement": {t: rounded(a) for t, a in m.condition_agreements.items()},
         "classes_counted": list(ref.counted),
         "per_condition_classes_counted": {
             t: list(s.counted) for t, s in reference.per_condition.items()

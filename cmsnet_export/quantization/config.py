@@ -73,6 +73,13 @@ class AccuracyConfig(StepConfig):
     min_pixel_agreement: float | None = Field(
         None, ge=0.0, le=1.0, description="least share of pixels labelled as the float model does"
     )
+    min_condition_agreement: float | None = Field(
+        None,
+        ge=0.0,
+        le=1.0,
+        description="least pixel agreement of any one condition (rain, night…): an overall "
+        "99.5 % can hide one condition well below it",
+    )
     confidence: float | None = Field(
         None,
         gt=0.0,

@@ -68,6 +68,7 @@ def budget_table(report: dict[str, Any]) -> tuple[list[str], list[list[str]], li
                 pp_interval(part["miou_drop_pp"], iv.get("miou_drop_pp"), 3),
                 f"{worst['condition']} {pp_interval(worst['drop_pp'], condition_iv, 3)}",
                 pct_interval(part["pixel_agreement"], iv.get("pixel_agreement"), 3),
+                _lowest_agreement(part),
                 holds,
             ]
         )
@@ -82,9 +83,20 @@ def budget_table(report: dict[str, Any]) -> tuple[list[str], list[list[str]], li
         "mIoU drop",
         "worst condition",
         "agreement",
+        "lowest condition agreement",
         "holds",
     ]
     return header, rows, warnings
+
+
+def _lowest_agreement(part: dict[str, Any]) -> str:
+    """The condition the int8 graph agrees least with the float one on, with its interval."""
+    per_tag = part.get("per_condition_agreement")
+    if not per_tag:
+        return MISSING  # a report written before the budget recorded it
+    tag = min(per_tag, key=per_tag.get)
+    interval = ((part.get("intervals") or {}).get("per_condition_agreement") or {}).get(tag)
+    return f"{tag} {pct_interval(per_tag[tag], interval, 3)}"
 
 
 def verdict_basis(report: dict[str, Any]) -> str:

@@ -1,0 +1,81 @@
+"""The INT8 benchmark's own rows (``--variants``) and the side-by-side timing script, at tiny size."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from conftest import write_recipe
+
+from cmsnet_export.cli import main
+
+REPO = Path(__file__).parents[1]
+EXACT = "  - remove: {softmax: argmax, dropout: true}\n  - fuse_bn: {}\n  - export: {opset: 17}\n"
+
+
+def _script(name: str, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, str(REPO / "benchmarks" / name), *args],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "CMSNET_QUIET": "1"},
+        check=False,
+    )
+
+
+def test_quantization_benchmark_builds_the_rows_it_is_given(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    steps = EXACT + "  - quantize: {calibration: {frames: 4, method: minmax}}\n"
+    recipe = write_recipe(tmp_path / "q.yaml", tiny_checkpoint, tiny_data, steps)
+    out = tmp_path / "rows.json"
+    variants = {"8 frames": {"calibration": {"frames": 8}}, "head int8": {"float_head": False}}
+    done = _script(
+        "quantization.py", str(recipe), "--variants", json.dumps(variants),
+        "--iterations", "2", "--threads", "1", "--json", str(out),
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    rows = json.loads(out.read_text())["rows"]
+    assert set(rows) == {"8 frames", "head int8", "fp32"}
+    assert "8 calibration frames" not in done.stdout  # the header names the recipe's: 4
+    assert "4 calibration frames" in done.stdout
+    for key in variants:
+        for split in ("val", "test"):
+            per_tag = rows[key][split]["agreement_per_condition"]
+            assert per_tag and all(0.0 < a <= 1.0 for a in per_tag.values())
+        assert rows[key]["ort_ms"] > 0
+    # the head quantized: three more int8 nodes, not one conv fewer in float (the stem stays)
+    assert rows["head int8"]["convs_in_float"] == rows["8 frames"]["convs_in_float"] - 1
+    table = [ln for ln in done.stdout.splitlines() if ln.startswith("| 8 frames |")]
+    assert len(table) == 1 and table[0].count("|") == 15  # 14 columns, lowest conditions included
+
+
+def test_side_by_side_times_artefacts_in_one_loop(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    recipe = write_recipe(tmp_path / "fp32.yaml", tiny_checkpoint, tiny_data, EXACT)
+    main([str(recipe), "--out", str(tmp_path)])
+    first = tmp_path / "fp32" / "model.onnx"
+    twin = tmp_path / "twin" / "model.onnx"
+    twin.parent.mkdir()
+    shutil.copy(first, twin)
+    out = tmp_path / "side.json"
+    done = _script(
+        "side_by_side.py", str(first), str(twin), "--iterations", "60", "--threads", "1",
+        "--json", str(out),
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    timed = json.loads(out.read_text())["onnxruntime"]
+    assert list(timed) == ["fp32/model.onnx", "twin/model.onnx"]
+    assert timed["fp32/model.onnx"]["vs_first"] == 1.0
+    ratio = timed["twin/model.onnx"]
+    # the same file twice: the ratio is about 1, its interval measured in the same loop
+    assert 0.7 < ratio["vs_first"] < 1.4 and ratio["interval"] is not None
+    assert "| twin/model.onnx |" in done.stdout
+    missing = _script("side_by_side.py", str(first), str(tmp_path / "nope.onnx"))
+    assert missing.returncode == 2 and "no such file" in missing.stderr
+    assert "Traceback" not in missing.stderr
