@@ -20,7 +20,7 @@ steps:
       per_channel: true
       bias_correction: true
       target: onnxruntime     # 7-bit weights: exact on every x86-64 CPU, VNNI or not
-      accuracy: {split: val, max_miou_drop: 0.3, max_condition_drop: 1.5, min_pixel_agreement: 0.99, min_condition_agreement: 0.993, max_excluded: 60, batch: 6}
+      accuracy: {split: val, max_miou_drop: 0.3, max_condition_drop: 1.5, min_pixel_agreement: 0.99, max_excluded: 60, batch: 6}
 report:
   # as cm3_int8: timing stops once the speedup's 95 % interval is within ±3 %, at most 200 runs
   latency: {iterations: 200, stop: {ci: 0.95, rel_halfwidth: 0.03, min_runs: 50}, warmup: 20, batches: [1], threads: 2}

@@ -439,6 +439,9 @@ def test_tensorrt5_kit_round_trip(px2_runs: dict[str, Path], tmp_path: Path) -> 
     kit = tmp_path / "kit"
     manifest = make_kit(px2_runs["dgpu"], kit, tensorrt_version="5.1.5", frames=2, iterations=20)
     assert manifest["deployed"]["file"] == "model.onnx"
+    # the report's conformance check names the board's file as published, beside report.json
+    checked = json.loads((px2_runs["dgpu"] / "report.json").read_text())["target"]["conformance"]
+    assert checked["artifact"] == "model.onnx" and checked["passed"]
     assert (kit / "calibration.cache").read_text().startswith("TRT-5105-EntropyCalibration2\n")
     assert manifest["flags"] == ["--int8"]
     assert {p.name for p in (kit / "inputs").iterdir()} == {"frame_000.raw", "frame_001.raw"}

@@ -92,7 +92,8 @@ def target_facts(ctx: StepContext) -> dict[str, Any]:
     float_name = ctx.float_onnx_path.name if ctx.float_onnx_path else None
     row = target.deployment(precision, ctx.onnx_path.name, float_name)  # type: ignore[arg-type]
     name = target.deployed_name(precision, ctx.onnx_path.name, float_name)  # type: ignore[arg-type]
-    checked = conformance(ctx.workdir / name, target)
+    # named as it will be published, beside report.json (the work folder is renamed into place)
+    checked: dict[str, Any] = {**conformance(ctx.workdir / name, target), "artifact": name}
     if not checked["passed"]:
         raise CmsnetError(f"{name} {failure_line(checked)}")
     deployed = [name, *(["calibration.cache"] if row.cache else [])]

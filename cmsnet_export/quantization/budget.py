@@ -330,7 +330,7 @@ def _split_record(
         "per_condition_drop_pp": {t: rounded(d) for t, d in m.conditions.items()},
         "worst_condition": {"condition": tag, "drop_pp": worst},
         "pixel_agreement": m.agreement,
-        "per_condition_agreement": {t: rounded(a) for t, a in m.condition_agreements.items()},
+        "per_condition_agreement": {t: rounded(a, 6) for t, a in m.condition_agreements.items()},
         "classes_counted": list(ref.counted),
         "per_condition_classes_counted": {
             t: list(s.counted) for t, s in reference.per_condition.items()

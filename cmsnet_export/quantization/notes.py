@@ -19,13 +19,19 @@ if TYPE_CHECKING:
     from .config import QuantizeConfig
 
 
-def rounded(value: float | None) -> float | None:
-    return None if value is None else round(float(value), 3)
+def rounded(value: float | None, digits: int = 3) -> float | None:
+    """pp to a thousandth; shares (``digits=6``) to a ten-thousandth of a percent, as the
+    99.3 % bounds they meet need more than three decimals of a fraction."""
+    return None if value is None else round(float(value), digits)
 
 
 def rounded_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [
-        {k: (rounded(v) if isinstance(v, float) else v) for k, v in row.items()} for row in rows
+        {
+            k: (rounded(v, 6 if "agreement" in k else 3) if isinstance(v, float) else v)
+            for k, v in row.items()
+        }
+        for row in rows
     ]
 
 
