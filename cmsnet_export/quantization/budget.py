@@ -145,7 +145,12 @@ class _Measured:
             drop=_drop_pp(reference.overall, current.overall),
             conditions={t: d for t, d in drops.items() if d is not None},
             agreement=sum(agree) / max(1, int(counts.cell_pixels.sum())),
-            condition_agreements=_per_condition(split.frames, agree, reference.predictions),
+            # every sequence once: the point estimate of each condition's share (the int8
+            # graph is scored alone, so its Evaluation has no reference to agree with)
+            condition_agreements={
+                t: float(counts.agreement(np.ones((1, len(counts.units))), t)[0])
+                for t in counts.tags
+            },
             intervals=paired_intervals(counts, confidence or CONFIDENCE),
             confidence=confidence,
         )
@@ -194,20 +199,6 @@ class _Measured:
             return f"{what} {fmt(point)}"
         end = "upper" if bound > point else "lower"
         return f"{what} {fmt(point)}, {end} end of its {self.confidence:.0%} interval {fmt(bound)}"
-
-
-def _per_condition(
-    frames: list[Frame], agree: list[int], predictions: list[np.ndarray]
-) -> dict[str, float]:
-    """Each condition's share of pixels labelled as the float graph does, from each frame's
-    count (the int8 graph is scored alone: its Evaluation has no reference to agree with)."""
-    same: dict[str, int] = {}
-    pixels: dict[str, int] = {}
-    for frame, a, p in zip(frames, agree, predictions, strict=True):
-        for tag in frame.tags:
-            same[tag] = same.get(tag, 0) + a
-            pixels[tag] = pixels.get(tag, 0) + p.size
-    return {t: same[t] / pixels[t] for t in sorted(same)}
 
 
 def _largest(drops: dict[str, float]) -> tuple[str, float]:
