@@ -2,7 +2,7 @@
 
     python benchmarks/pruning.py recipes/cm3_pruned_int8.yaml [--ratios 0.2,0.35,0.5]
         [--importance l1,bn_scale,taylor] [--iterations 100] [--plot pruning.png] [--data ROOT]
-        [--reconstruct] [--macs 0.5] [--no-distill]
+        [--reconstruct] [--macs 0.5] [--peer 0.5] [--no-distill]
 
 Every variant starts from the recipe's checkpoint and runs the recipe's own ``remove``, ``prune``
 (ratio and importance swept), ``finetune`` (its settings as written, BN recalibration included, or
@@ -17,16 +17,27 @@ Markdown table; ``--plot`` writes mIoU and pixel agreement against latency.
 from __future__ import annotations
 
 import argparse
+import copy
 from pathlib import Path
 from typing import Any
 
+import torch
+import torch_pruning as tp
+
 from cmsnet_export.log_setup import quiet_onnxruntime
 from cmsnet_export.metrics import miou_drop_pp
+from cmsnet_export.models.cmsnet import CMSNet
 from cmsnet_export.onnx_graph import conv_macs
+from cmsnet_export.prune_search import macs_of
 from cmsnet_export.reconstruction import ReconstructConfig
 from cmsnet_export.scoring import Evaluation, worst_condition
 from cmsnet_export.steps import STEPS
+from cmsnet_export.steps.base import StepContext
+from cmsnet_export.steps.prune import PruneConfig
 from cmsnet_export.variants import RecipeVariants
+
+#: bisection steps on the peer's one ratio (0…0.9: to within 0.001)
+PEER_BISECTIONS = 10
 
 
 def main() -> None:
@@ -43,6 +54,12 @@ def main() -> None:
         default="",
         help="comma-separated conv-MAC shares to keep, each with per-group ratios searched "
         "(prune.macs, the recipe's prune.search settings)",
+    )
+    parser.add_argument(
+        "--peer",
+        default="",
+        help="comma-separated conv-MAC shares at which plain Torch-Pruning (one ratio over every "
+        "conv, group L2 norm, no refit) is the peer, with the same fine-tune",
     )
     parser.add_argument(
         "--no-distill", action="store_true", help="only the un-tuned rows (no fine-tune at all)"
@@ -77,6 +94,7 @@ def _run(v: RecipeVariants, args: argparse.Namespace, parser: argparse.ArgumentP
         args.reconstruct,
         [float(m) for m in args.macs.split(",") if m],
         not args.no_distill,
+        [float(m) for m in args.peer.split(",") if m],
     )
     chosen_on = v.score(variants, args.choose_on, args.threads)
     results, timed = v.measure(variants, args.iterations, args.threads)
@@ -99,9 +117,12 @@ def _build(
     reconstruct: bool,
     macs: list[float],
     distill_rows: bool = True,
+    peer: list[float] | None = None,
 ) -> tuple[dict[str, Path], dict[str, dict[str, Any]]]:
     """The unpruned export and each ratio (or searched MAC share) × importance (× with and
-    without the least-squares refit, with ``--reconstruct``), un-tuned and distilled."""
+    without the least-squares refit, with ``--reconstruct``), and plain Torch-Pruning at each
+    ``peer`` MAC share, un-tuned and distilled."""
+    peer = peer or []
     unpruned = v.fork(v.base, model=v.base.reference)
     STEPS["remove"].apply(v.steps["remove"], unpruned)
     variants: dict[str, Path] = {"unpruned": v.export_fp32(unpruned, "unpruned")}
@@ -109,34 +130,72 @@ def _build(
         "unpruned": {"ratio": "0", "importance": "–", "distill": "–"}
     }
     # the recipe's own refit settings when it has them
-    refit_config = v.steps["prune"].reconstruct or ReconstructConfig()
+    prune = v.steps["prune"]
+    assert isinstance(prune, PruneConfig)
+    refit_config = prune.reconstruct or ReconstructConfig()
     # one ratio everywhere, or a MAC share whose per-group ratios the prune step searches
     choices = [(f"{r:g}", {"ratio": r, "macs": None}) for r in ratios] + [
         (f"macs {m:g}", {"ratio": None, "macs": m}) for m in macs
     ]
+
+    def add(ctx: StepContext, label: str, importance: str, refit: bool) -> None:
+        """The pruned ``ctx`` as it is, and distilled by the recipe's own fine-tune."""
+        for distill in (False, True) if distill_rows else (False,):
+            name = f"{label} {importance}{' recon' if refit else ''}{' distill' if distill else ''}"
+            if distill:
+                tuned = STEPS["finetune"].apply(v.steps["finetune"], ctx).checks
+                rows[name] = {"minutes": tuned["wall_seconds"] / 60}
+            else:
+                rows[name] = {}
+            rows[name] |= {"ratio": label, "importance": importance}
+            rows[name] |= {"distill": distill, "reconstruct": refit}
+            variants[name] = v.export_fp32(ctx, name.replace(" ", "_"))
+
     for label, amount in choices:
         for importance in importances:
             for refit in (False, True) if reconstruct else (False,):
                 ctx = v.fork(unpruned)
                 update = amount | {"importance": importance}
-                config = v.steps["prune"].model_copy(
+                config = prune.model_copy(
                     update=update | {"reconstruct": refit_config if refit else None}
                 )
                 STEPS["prune"].apply(config, ctx)
-                for distill in (False, True) if distill_rows else (False,):
-                    name = (
-                        f"{label} {importance}{' recon' if refit else ''}"
-                        f"{' distill' if distill else ''}"
-                    )
-                    if distill:
-                        tuned = STEPS["finetune"].apply(v.steps["finetune"], ctx).checks
-                        rows[name] = {"minutes": tuned["wall_seconds"] / 60}
-                    else:
-                        rows[name] = {}
-                    rows[name] |= {"ratio": label, "importance": importance}
-                    rows[name] |= {"distill": distill, "reconstruct": refit}
-                    variants[name] = v.export_fp32(ctx, name.replace(" ", "_"))
+                add(ctx, label, importance, refit)
+    for share in peer:
+        ctx = v.fork(unpruned)
+        ctx.model, ratio = _plain_torch_pruning(ctx.model, share, ctx.input_size)
+        add(ctx, f"torch-pruning {ratio:.3f}", "group_norm", False)
     return variants, rows
+
+
+def _plain_torch_pruning(
+    model: CMSNet, share: float, input_size: tuple[int, int]
+) -> tuple[CMSNet, float]:
+    """The peer: Torch-Pruning as its own examples use it, on a copy of ``model``. Every conv but the
+    classifier's outputs is prunable (block outputs too, across the residuals), one ratio
+    everywhere, ranked by the group L2 norm (its GroupNormPruner's criterion), no refit; the
+    ratio is bisected so the conv MACs meet ``share``. Returns the pruned copy and the ratio."""
+    whole = macs_of(model, input_size)
+
+    def pruned(ratio: float) -> CMSNet:
+        candidate = copy.deepcopy(model)
+        output, candidate.output = candidate.output, "logits"
+        tp.pruner.MetaPruner(
+            candidate,
+            torch.zeros(1, 3, 64, 64),
+            importance=tp.importance.GroupMagnitudeImportance(p=2),
+            pruning_ratio=ratio,
+            ignored_layers=[candidate.classifier],
+            round_to=8,
+        ).step()
+        candidate.output = output
+        return candidate.eval()
+
+    low, high = 0.0, 0.9
+    for _ in range(PEER_BISECTIONS):
+        mid = (low + high) / 2
+        low, high = (low, mid) if macs_of(pruned(mid), input_size) <= share * whole else (mid, high)
+    return pruned(high), high
 
 
 def _print_table(

@@ -45,15 +45,21 @@ def macs_of(model: nn.Module, input_size: tuple[int, int]) -> int:
     return sum(r.macs for r in layer_table(model, input_size))
 
 
-def sensitivity(unpruned: nn.Module, pruned: nn.Module, batches: list[torch.Tensor]) -> float:
-    """Mean per-pixel KL(unpruned ‖ pruned) of the class distributions at the logits' size."""
-    total, count = 0.0, 0
+def log_probs(model: nn.Module, batches: list[torch.Tensor]) -> list[torch.Tensor]:
+    """The class log-probabilities at the logits' size, one tensor per batch."""
     with torch.inference_mode():
-        for x in batches:
-            p = F.log_softmax(unpruned.logits(x), dim=1)  # type: ignore[operator]
-            q = F.log_softmax(pruned.logits(x), dim=1)  # type: ignore[operator]
-            total += float((p.exp() * (p - q)).sum(dim=1).sum())
-            count += p.shape[0] * p.shape[2] * p.shape[3]
+        return [F.log_softmax(model.logits(x), dim=1) for x in batches]  # type: ignore[operator]
+
+
+def sensitivity(
+    reference: list[torch.Tensor], pruned: nn.Module, batches: list[torch.Tensor]
+) -> float:
+    """Mean per-pixel KL(unpruned ‖ pruned) of the class distributions at the logits' size
+    (``reference``: the unpruned network's ``log_probs`` of the same batches)."""
+    total, count = 0.0, 0
+    for p, q in zip(reference, log_probs(pruned, batches), strict=True):
+        total += float((p.exp() * (p - q)).sum(dim=1).sum())
+        count += p.shape[0] * p.shape[2] * p.shape[3]
     return total / max(1, count)
 
 
@@ -69,6 +75,7 @@ def measure_sensitivities(
     """group → ratio → {"kl", "macs"}: each group pruned alone (``prune(copy, {group: r})``
     prunes, and refits, a copy in place); ratio 0 is the unpruned network."""
     whole = macs_of(model, input_size)
+    reference = log_probs(model, batches)
     out: dict[str, dict[float, dict[str, float]]] = {}
     for group in groups:
         out[group] = {0.0: {"kl": 0.0, "macs": float(whole)}}
@@ -76,7 +83,7 @@ def measure_sensitivities(
             candidate = copy.deepcopy(model)
             prune(candidate, {group: ratio})
             out[group][ratio] = {
-                "kl": sensitivity(model, candidate, batches),
+                "kl": sensitivity(reference, candidate, batches),
                 "macs": float(macs_of(candidate, input_size)),
             }
         worst = max(config.ratios)

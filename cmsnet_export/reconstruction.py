@@ -15,6 +15,7 @@ fit never saw, and reported.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from typing import Any
 
@@ -58,6 +59,10 @@ def refit_targets(pruned: nn.Module, unpruned: nn.Module) -> list[str]:
     return out
 
 
+class _Enough(Exception):
+    """Raised by the last hook a capture needs: the rest of the forward pass is not computed."""
+
+
 def _capture(
     model: nn.Module,
     names: list[str],
@@ -66,11 +71,13 @@ def _capture(
     config: ReconstructConfig,
 ) -> dict[str, torch.Tensor]:
     """The input (``what="input"``) or output of each module in ``names`` at
-    ``config.positions`` positions of each frame (rows × channels, float64), in one pass over
+    ``config.positions`` positions of each frame (rows × channels, float32), in one pass over
     ``batches``: the same positions for the same batch list in either network, so rows pair up,
-    and no full feature map is kept."""
+    and no full feature map is kept. Each pass stops at the last module it needs (a refit of
+    an early block costs a fraction of a forward pass)."""
     modules = dict(model.named_modules())
     rows: dict[str, list[torch.Tensor]] = {name: [] for name in names}
+    fired: set[str] = set()
 
     def hook_for(name: str) -> Callable[[nn.Module, tuple[torch.Tensor, ...], torch.Tensor], None]:
         def hook(_: nn.Module, args: tuple[torch.Tensor, ...], out: torch.Tensor) -> None:
@@ -79,7 +86,10 @@ def _capture(
             rng = np.random.default_rng([config.seed, len(rows[name])])
             size = min(config.positions, flat.shape[1])
             picked = torch.from_numpy(rng.choice(flat.shape[1], size=size, replace=False))
-            rows[name].append(flat[:, picked].reshape(-1, t.shape[1]).double())
+            rows[name].append(flat[:, picked].reshape(-1, t.shape[1]).float())
+            fired.add(name)
+            if len(fired) == len(names):
+                raise _Enough
 
         return hook
 
@@ -87,11 +97,38 @@ def _capture(
     try:
         with torch.inference_mode():
             for batch in batches:
-                model(batch)
+                fired.clear()
+                with contextlib.suppress(_Enough):
+                    model(batch)
     finally:
         for handle in handles:
             handle.remove()
     return {name: torch.cat(found) for name, found in rows.items()}
+
+
+class UnprunedOutputs:
+    """The unpruned network's outputs at the refit layers, on the fit and the held-out frames.
+
+    They never change, so each layer's are captured once: for the layers of one refit, and for
+    the search's many candidates, which refit the same layers again and again."""
+
+    def __init__(
+        self,
+        unpruned: nn.Module,
+        fit: list[torch.Tensor],
+        held_out: list[torch.Tensor],
+        config: ReconstructConfig,
+    ) -> None:
+        self.unpruned, self.config = unpruned.eval(), config
+        self.batches = {"fit": fit, "held_out": held_out}
+        self._cache: dict[tuple[str, str], torch.Tensor] = {}
+
+    def get(self, names: list[str], which: str) -> dict[str, torch.Tensor]:
+        missing = [n for n in names if (which, n) not in self._cache]
+        if missing:
+            found = _capture(self.unpruned, missing, self.batches[which], "output", self.config)
+            self._cache.update({(which, n): t for n, t in found.items()})
+        return {n: self._cache[(which, n)] for n in names}
 
 
 def _relative_error(conv: nn.Conv2d, x: torch.Tensor, y: torch.Tensor) -> float:
@@ -105,29 +142,26 @@ def _relative_error(conv: nn.Conv2d, x: torch.Tensor, y: torch.Tensor) -> float:
 
 def reconstruct(
     pruned: nn.Module,
-    unpruned: nn.Module,
-    fit: list[torch.Tensor],
-    held_out: list[torch.Tensor],
-    config: ReconstructConfig,
+    unpruned: UnprunedOutputs,
     log: Callable[[str], None] = lambda _: None,
+    measure: bool = True,
 ) -> list[dict[str, Any]]:
     """Refit every conv of ``pruned`` that lost input channels (in place); returns each layer's
-    held-out relative error before and after. ``fit``/``held_out``: normalised N×3×H×W batches."""
+    held-out relative error before and after (``measure=False``: no held-out pass, and no
+    errors, for a search that only scores the result)."""
     pruned.eval()
-    unpruned.eval()
+    config, fit, held_out = unpruned.config, unpruned.batches["fit"], unpruned.batches["held_out"]
     rows = []
-    targets = refit_targets(pruned, unpruned)
-    # the unpruned outputs never change: one pass each; the pruned inputs change with every
-    # earlier refit, so they are captured per layer
-    y_fit = _capture(unpruned, targets, fit, "output", config)
-    y_held_out = _capture(unpruned, targets, held_out, "output", config)
-    for name in targets:
+    for name in refit_targets(pruned, unpruned.unpruned):
         conv = dict(pruned.named_modules())[name]
         assert isinstance(conv, nn.Conv2d)
-        x, y = _capture(pruned, [name], fit, "input", config)[name], y_fit[name]
-        x_held = _capture(pruned, [name], held_out, "input", config)[name]
-        y_held = y_held_out[name]
-        before = _relative_error(conv, x_held, y_held)
+        # the pruned inputs change with every earlier refit, so they are captured per layer
+        x = _capture(pruned, [name], fit, "input", config)[name].double()
+        y = unpruned.get([name], "fit")[name].double()
+        if measure:
+            x_held = _capture(pruned, [name], held_out, "input", config)[name].double()
+            y_held = unpruned.get([name], "held_out")[name].double()
+            before = _relative_error(conv, x_held, y_held)
         design = torch.cat([x, torch.ones(len(x), 1, dtype=x.dtype)], dim=1)
         gram = design.T @ design
         ridge = RIDGE * gram.diagonal().mean() * torch.eye(len(gram), dtype=gram.dtype)
@@ -139,7 +173,8 @@ def reconstruct(
                 conv.bias = nn.Parameter(bias.to(conv.weight.dtype))
             else:
                 conv.bias.copy_(bias.to(conv.bias.dtype))
-        after = _relative_error(conv, x_held, y_held)
-        rows.append({"layer": name, "error_before": before, "error_after": after})
-        log(f"prune: refit {name}: held-out relative error {before:.4f} → {after:.4f}")
+        if measure:
+            after = _relative_error(conv, x_held, y_held)
+            rows.append({"layer": name, "error_before": before, "error_after": after})
+            log(f"prune: refit {name}: held-out relative error {before:.4f} → {after:.4f}")
     return rows

@@ -67,6 +67,34 @@ def test_prune_cuts_every_target_layer_by_the_ratio(ratio: float) -> None:
     assert total_after < (1 - ratio + 0.05) * sum(r.macs for r in before.values())
 
 
+@pytest.mark.parametrize(("importance", "power"), [("l1", 1), ("group_norm", 2)])
+def test_group_importance_keeps_the_channels_of_largest_norm_over_the_coupled_layers(
+    importance: str, power: int
+) -> None:
+    torch.manual_seed(0)
+    model = build("CM3", input_size=TINY_INPUT).eval()
+    for m in model.modules():  # BN scales that differ, so they weigh in the ranking
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.weight.data.uniform_(0.2, 2.0)
+    expand, expand_bn, _ = model.backbone.blocks[3].conv[0]
+    _, depthwise_bn, _ = model.backbone.blocks[3].conv[1]
+    project = model.backbone.blocks[3].conv[2][0]
+    # each expansion channel's norm summed over the layers that lose it when it goes, as
+    # Torch-Pruning scores them: the expand conv's rows, both BN scales, the projection's
+    # columns (the depthwise conv's weights are not among them)
+    score = sum(
+        w.detach().abs().pow(power).flatten(1).sum(1)
+        for w in (expand.weight, project.weight.transpose(0, 1))
+    ) + sum(bn.weight.detach().abs().pow(power) for bn in (expand_bn, depthwise_bn))
+    rows = expand.weight.detach().flatten(1).clone()
+    spec = STEPS["prune"]
+    config = spec.config(ratio={"blocks.3": 0.5}, importance=importance)
+    spec.apply(config, _Ctx(model))  # type: ignore[arg-type]
+    kept_rows = model.backbone.blocks[3].conv[0][0].weight.detach().flatten(1)
+    kept = sorted(int(torch.cdist(r[None], rows).argmin()) for r in kept_rows)
+    assert kept == sorted(score.argsort(descending=True)[: len(kept_rows)].tolist())
+
+
 def test_pruned_recipe_exports_with_the_reported_widths(
     tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
 ) -> None:
@@ -229,6 +257,8 @@ def test_pruning_benchmark_runs_at_tiny_size(
             "--plot",
             str(plot),
             "--reconstruct",
+            "--peer",
+            "0.6",
         ],
         capture_output=True,
         text=True,
@@ -257,6 +287,10 @@ def test_pruning_benchmark_runs_at_tiny_size(
     assert chosen[0] == 100.0 and all(0 < a <= 100 for a in chosen)
     assert shares[0] == 100.0 and len(set(shares[1:5])) == 1 and len(set(shares[5:])) == 1
     assert 100 > shares[1] > shares[5] > 0  # the refit changes weights, never widths
+    # the peer, plain Torch-Pruning at 60 % of the MACs, as it is and with the same fine-tune
+    peer = [ln.split(" | ") for ln in done.stdout.splitlines() if ln.startswith("| torch-")]
+    assert [r[1:4] for r in peer] == [["group_norm", "no", "no"], ["group_norm", "no", "yes"]]
+    assert peer[0][4] == peer[1][4] and 55 < float(peer[0][5]) <= 60.0
     assert plot.stat().st_size > 1000
 
 

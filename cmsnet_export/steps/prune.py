@@ -39,7 +39,7 @@ from ..prune_search import (
     measure_sensitivities,
     search_report,
 )
-from ..reconstruction import ReconstructConfig, reconstruct
+from ..reconstruction import ReconstructConfig, UnprunedOutputs, reconstruct
 from .base import StepConfig, StepContext, StepResult
 
 #: ratio groups: ``expansion`` (blocks 1–16), ``blocks.N`` (one block), ``pyramid``, ``projection``
@@ -62,8 +62,10 @@ class PruneConfig(StepConfig):
     search: SearchConfig = Field(
         default_factory=SearchConfig, description="how macs: measures the sensitivities"
     )
-    importance: Literal["l1", "bn_scale", "taylor"] = Field(
-        "l1", description="channel ranking: weight L1 norm, BN |γ|, or first-order Taylor"
+    importance: Literal["l1", "group_norm", "bn_scale", "taylor"] = Field(
+        "l1",
+        description="channel ranking: L1 or L2 (group_norm) norm over the coupled group's "
+        "weights, BN |γ|, or first-order Taylor",
     )
     taylor_frames: int = Field(4, ge=1, description="train frames whose loss gradient ranks taylor")
     round_to: int = Field(8, ge=1, description="kept channel counts are multiples of this")
@@ -153,8 +155,11 @@ def _protected(model: nn.Module, patterns: list[str]) -> set[nn.Module]:
 
 
 def _importance(config: PruneConfig, model: CMSNet, ctx: StepContext) -> tp.importance.Importance:
-    if config.importance == "l1":
-        return tp.importance.MagnitudeImportance(p=1)
+    if config.importance in ("l1", "group_norm"):
+        # Torch-Pruning sums each channel's norm over every coupled layer (the expand conv's
+        # outputs, its BN, the depthwise conv, the projection's inputs); group_norm is its
+        # GroupNormPruner's ranking, the squared L2 norm
+        return tp.importance.GroupMagnitudeImportance(p=1 if config.importance == "l1" else 2)
     if config.importance == "bn_scale":
         if not any(isinstance(m, nn.BatchNorm2d) for m in model.modules()):
             raise RecipeError(
@@ -177,6 +182,7 @@ def apply(config: PruneConfig, ctx: StepContext) -> StepResult:
     model = ctx.model
     groups = target_groups(model)
     _protected(model, config.protect)  # an idle pattern fails before any search
+    # the unpruned copy the refit reproduces, its outputs captured once for search and refit
     refit_frames = _refit_frames(config.reconstruct, ctx) if config.reconstruct else None
     searched = None
     if config.macs is not None:
@@ -187,11 +193,8 @@ def apply(config: PruneConfig, ctx: StepContext) -> StepResult:
     before = layer_table(model, ctx.input_size)
     names = {m: n for n, m in model.named_modules()}
     widths_before = {names[c]: c.out_channels for conv_list in groups.values() for c in conv_list}
-    unpruned = copy.deepcopy(model) if refit_frames is not None else None
     _prune_with(config, ctx, model, ratios)
-    refit = None
-    if refit_frames is not None and unpruned is not None:
-        refit = _refit(refit_frames, ctx, model, unpruned)
+    refit = _refit(refit_frames, ctx, model) if refit_frames is not None else None
     after = layer_table(model, ctx.input_size)
     channels = {
         name: {"before": widths_before[name], "after": conv.out_channels}
@@ -223,19 +226,11 @@ def apply(config: PruneConfig, ctx: StepContext) -> StepResult:
 
 @dataclass
 class _RefitFrames:
-    """The refit's settings and its frames, loaded once (the search refits many candidates)."""
+    """The refit's frames and the unpruned outputs on them, loaded once (the search refits many
+    candidates)."""
 
-    config: ReconstructConfig
     names: list[str]
-    batches: list[torch.Tensor]
-
-    @property
-    def fit(self) -> list[torch.Tensor]:
-        return self.batches[: self.config.frames]
-
-    @property
-    def held_out(self) -> list[torch.Tensor]:
-        return self.batches[self.config.frames :]
+    outputs: UnprunedOutputs
 
 
 def _frame_batches(
@@ -254,24 +249,18 @@ def _frame_batches(
 
 def _refit_frames(config: ReconstructConfig, ctx: StepContext) -> _RefitFrames:
     names, batches = _frame_batches(ctx, "train", config.frames + config.held_out, "reconstruct")
-    return _RefitFrames(config, names, batches)
+    fit, held_out = batches[: config.frames], batches[config.frames :]
+    return _RefitFrames(names, UnprunedOutputs(copy.deepcopy(ctx.model), fit, held_out, config))
 
 
-def _refit(
-    frames: _RefitFrames,
-    ctx: StepContext,
-    model: nn.Module,
-    unpruned: nn.Module,
-    quiet: bool = False,
-) -> dict[str, Any]:
+def _refit(frames: _RefitFrames, ctx: StepContext, model: nn.Module) -> dict[str, Any]:
     """The refit on the first train frames, its error measured on the next ones."""
-    config = frames.config
-    log = (lambda _: None) if quiet else ctx.log
-    log(f"prune: refitting the convs that lost inputs on {config.frames} train frame(s)")
-    rows = reconstruct(model, unpruned, frames.fit, frames.held_out, config, log)
+    fitted = frames.outputs.config.frames
+    ctx.log(f"prune: refitting the convs that lost inputs on {fitted} train frame(s)")
+    rows = reconstruct(model, frames.outputs, ctx.log)
     return {
-        "frames": frames.names[: config.frames],
-        "held_out": frames.names[config.frames :],
+        "frames": frames.names[:fitted],
+        "held_out": frames.names[fitted:],
         "layers": rows,
         "median_error_before": float(np.median([r["error_before"] for r in rows]))
         if rows
@@ -296,7 +285,7 @@ def _search(
     def prune(candidate: nn.Module, ratios: dict[str, float]) -> None:
         _prune_with(config, ctx, candidate, ratios)
         if refit is not None:
-            _refit(refit, ctx, candidate, model, quiet=True)
+            reconstruct(candidate, refit.outputs, measure=False)
 
     whole = macs_of(model, ctx.input_size)
     counted: dict[tuple[float, ...], float] = {}
