@@ -39,6 +39,12 @@ class SearchConfig(BaseModel):
     )
     frames: int = Field(4, ge=1, description="val frames each sensitivity is measured on")
     split: str = Field("val", description="the split they come from (never the eval split)")
+    refit_frames: int | None = Field(
+        None,
+        ge=2,
+        description="with prune.reconstruct: the candidates are refit on this many of its "
+        "frames (fewer: a cheaper search; default: all of them, as the final refit)",
+    )
 
 
 def macs_of(model: nn.Module, input_size: tuple[int, int]) -> int:

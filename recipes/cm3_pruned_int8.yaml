@@ -1,6 +1,7 @@
-# CM3 with 40 % of its expansion, pyramid and projection channels pruned, distilled back towards
-# the unpruned network, then quantized as cm3_int8 (the same budget, measured against this pruned
-# network's own FP32 export; the report's reference is still the unpruned PyTorch CM3). Measured:
+# CM3 at half its conv MACs, fully INT8 for the CPU: each group's ratio searched on val, the convs
+# that lost inputs refit by least squares, distilled back towards the unpruned CM3 (logits and block
+# outputs), then quantized as cm3_int8 (the same budget, measured against this pruned network's own
+# FP32 export; the report's reference is still the unpruned PyTorch CM3). Measured:
 # docs/pruning.md#the-pruned-recipes-measured
 name: cm3_pruned_int8
 target: onnxruntime-cpu

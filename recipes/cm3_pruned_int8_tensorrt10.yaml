@@ -1,4 +1,4 @@
-# The pruned CM3 of cm3_pruned_int8 (the same prune and distillation) for TensorRT 10, quantized
+# The pruned CM3 of cm3_pruned_int8 (the same search, refit and distillation) for TensorRT 10, quantized
 # as cm3_int8_tensorrt10: fewer MACs is what speeds up every GPU, INT8 or not. Measured against
 # the unpruned PyTorch CM3: docs/quantization.md#tensorrt-86--10-target-tensorrt
 name: cm3_pruned_int8_tensorrt10
@@ -11,16 +11,18 @@ data:
   eval_split: test
 steps:
   - remove: {softmax: argmax, dropout: true}
-  - prune: {ratio: 0.4, importance: l1, round_to: 8}   # docs/pruning.md#how-to-choose-a-ratio-measured
+  # half the conv MACs, each group's ratio searched on val, the convs that lost inputs refit by
+  # least squares: docs/pruning.md#how-much-to-prune-where-searched-prunemacs
+  - prune: {macs: 0.5, importance: l1, round_to: 8, reconstruct: {}, search: {ratios: [0.25, 0.5, 0.75], frames: 4, split: val}}
   - finetune:
-      epochs: 12
+      cpu_minutes: 20     # the budget is what it costs: docs/pruning.md#recovery-finetune
       lr: 0.001           # 0.01 diverged: docs/pruning.md#recovery-finetune
       targets: distill
       temperature: 2.0
-      frames: {split: train}   # not the 400 generated frames: docs/pruning.md#the-pruned-recipes-measured
+      features: 1.0       # feature distillation at the 17 block outputs
+      frames: {split: train, generated: 400}   # the unpruned network labels every frame
       val: {split: val, count: 8}   # KL to the unpruned network per epoch; the closest epoch is kept
       keep_best: true
-      recalibrate_bn: 16   # BN statistics re-estimated after pruning: docs/pruning.md#recovery-finetune
   - fuse_bn: {}
   - export: {opset: 17, simplify: true, dynamic_batch: false}
   - quantize:

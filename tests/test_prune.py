@@ -574,6 +574,35 @@ def test_searched_ratios_meet_the_mac_target_and_prune_the_insensitive_group_mos
     assert search["frames"] and set(search["frames"]) <= val  # fitted on val only
 
 
+def test_the_search_refits_its_candidates_on_refit_frames_and_the_result_on_all(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from cmsnet_export import reconstruction
+
+    steps = (
+        "  - remove: {softmax: argmax}\n"
+        "  - prune: {macs: 0.7, reconstruct: {frames: 4, held_out: 1, positions: 256}, "
+        "search: {ratios: [0.75], frames: 1, refit_frames: 2}}\n  - export: {opset: 17}\n"
+    )
+    recipe, _ = load_recipe(write_recipe(tmp_path / "r.yaml", tiny_checkpoint, tiny_data, steps))
+    ctx = build_context(recipe, tmp_path / "work", log=lambda _: None)
+    captured: list[tuple[str, int]] = []  # (input or output, frames) of every capture pass
+    real = reconstruction._capture
+
+    def spy(model, names, batches, what, config):  # type: ignore[no-untyped-def]
+        captured.append((what, len(batches)))
+        return real(model, names, batches, what, config)
+
+    monkeypatch.setattr(reconstruction, "_capture", spy)
+    checks = [STEPS[s.name].apply(s.config, ctx) for s in recipe.steps[:2]][-1].checks
+    inputs = [n for what, n in captured if what == "input"]
+    layers = len(checks["reconstruction"]["layers"])
+    final = inputs.index(4)  # the first pass of the final refit: four fit frames, one held out
+    assert set(inputs[:final]) == {2} and len(inputs[:final]) >= 18  # every candidate
+    assert sorted(inputs[final:]) == [1] * layers + [4] * layers
+    assert len(checks["reconstruction"]["frames"]) == 4
+
+
 def test_a_search_on_the_eval_split_or_past_its_reach_is_refused(
     tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
 ) -> None:

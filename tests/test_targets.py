@@ -577,6 +577,10 @@ def test_shipped_recipe_conforms_to_its_target(
             continue
         if name == "output_stride":
             body = {k: v for k, v in body.items() if k != "finetune"}
+        if name == "prune" and "macs" in body:  # one ratio instead of the search
+            body = {k: v for k, v in body.items() if k not in ("macs", "search")} | {"ratio": 0.5}
+        if name == "prune" and "reconstruct" in body:  # the refit kept: it adds conv biases
+            body["reconstruct"] = {"frames": 4, "held_out": 2, "positions": 256}
         if name == "quantize":
             body = {k: v for k, v in body.items() if k not in ("accuracy", "bias_correction")}
             body["calibration"] = {**body.get("calibration", {}), "frames": 2}

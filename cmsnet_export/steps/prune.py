@@ -282,10 +282,15 @@ def _search(
     names, batches = _frame_batches(ctx, search.split, search.frames, "search")
     model = ctx.model
 
+    outputs = refit.outputs if refit is not None else None
+    if outputs is not None and search.refit_frames is not None:
+        fit = outputs.batches["fit"][: search.refit_frames]
+        outputs = UnprunedOutputs(outputs.unpruned, fit, [], outputs.config)
+
     def prune(candidate: nn.Module, ratios: dict[str, float]) -> None:
         _prune_with(config, ctx, candidate, ratios)
-        if refit is not None:
-            reconstruct(candidate, refit.outputs, measure=False)
+        if outputs is not None:
+            reconstruct(candidate, outputs, measure=False)
 
     whole = macs_of(model, ctx.input_size)
     counted: dict[tuple[float, ...], float] = {}

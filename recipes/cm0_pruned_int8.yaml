@@ -1,0 +1,36 @@
+# CM0 (OS8, GPP) at half its conv MACs, fully INT8 for the CPU: each group's ratio searched on val,
+# the convs that lost inputs refit by least squares, distilled back towards the unpruned CM0 (logits
+# and block outputs), then quantized as cm0_int8 (the same budget, against this pruned network's own
+# FP32 export; the report's reference is still the unpruned PyTorch CM0).
+# Measured: docs/pruning.md#the-pruned-recipes-measured
+name: cm0_pruned_int8
+target: onnxruntime-cpu
+model:
+  checkpoint: ../artifacts/checkpoints/cm0.safetensors
+  arrangement: CM0
+data:
+  root: null            # a Kamino root, or null for the built-in generated sample (said loudly)
+  eval_split: test
+steps:
+  - remove: {softmax: argmax, dropout: true}
+  # an OS8 forward pass costs 3× CM3's: the candidates are refit on 4 of the 16 frames
+  - prune: {macs: 0.5, importance: l1, round_to: 8, reconstruct: {}, search: {ratios: [0.25, 0.5, 0.75], frames: 4, split: val, refit_frames: 4}}
+  - finetune:
+      cpu_minutes: 16     # the budget is what it costs: docs/pruning.md#recovery-finetune
+      lr: 0.001           # 0.01 diverged: docs/pruning.md#recovery-finetune
+      targets: distill
+      temperature: 2.0
+      features: 1.0       # feature distillation at the 17 block outputs
+      frames: {split: train, generated: 400}   # the unpruned network labels every frame
+      val: {split: val, count: 8}   # KL to the unpruned network per epoch; the closest epoch is kept
+      keep_best: true
+  - fuse_bn: {}
+  - export: {opset: 17, simplify: true, dynamic_batch: true}
+  - quantize:
+      calibration: {frames: 32, split: train, stratify: condition, method: mse, seed: 0}
+      per_channel: true
+      bias_correction: true
+      target: onnxruntime     # 7-bit weights: exact on every x86-64 CPU, VNNI or not
+      accuracy: {split: val, max_miou_drop: 0.3, max_condition_drop: 1.5, min_pixel_agreement: 0.99, max_excluded: 60, batch: 6}
+report:
+  latency: {iterations: 200, stop: {ci: 0.95, rel_halfwidth: 0.03, min_runs: 50}, warmup: 20, batches: [1], threads: 2}
