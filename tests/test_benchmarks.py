@@ -9,7 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from conftest import write_recipe
+import pytest
+from conftest import TINY_INPUT, write_recipe
 
 from cmsnet_export.cli import main
 
@@ -86,3 +87,51 @@ def test_side_by_side_times_artefacts_in_one_loop(
     missing = _script("side_by_side.py", str(first), str(tmp_path / "nope.onnx"))
     assert missing.returncode == 2 and "no such file" in missing.stderr
     assert "Traceback" not in missing.stderr
+
+
+def test_agreement_scores_finished_files_against_the_recipe_reference(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    import numpy as np
+    import onnx
+    import torch
+    from onnx import numpy_helper
+
+    from cmsnet_export.checkpoint import load_checkpoint
+    from cmsnet_export.data import load_frames, normalise_batch, scan_kamino
+
+    recipe = write_recipe(tmp_path / "fp32.yaml", tiny_checkpoint, tiny_data, EXACT)
+    main([str(recipe), "--out", str(tmp_path)])
+    exact = tmp_path / "fp32" / "model.onnx"
+    # the same graph with class 0's classifier bias raised: it labels every pixel 0
+    graph = onnx.load(str(exact))
+    classifier = [n for n in graph.graph.node if n.op_type == "Conv"][-1]
+    bias = next(i for i in graph.graph.initializer if i.name == classifier.input[2])
+    values = numpy_helper.to_array(bias).copy()
+    values[0] += 1e4
+    bias.CopyFrom(numpy_helper.from_array(values, bias.name))
+    (tmp_path / "zeros").mkdir()
+    onnx.save(graph, str(tmp_path / "zeros" / "model.onnx"))
+    done = _script(
+        "agreement.py", str(recipe), str(exact), str(tmp_path / "zeros" / "model.onnx"),
+        "--splits", "test", "--threads", "1",
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    rows = {
+        r.split(" | ")[0][2:]: r.split(" | ")
+        for r in done.stdout.splitlines()
+        if r.startswith("| ")
+    }
+    assert rows["fp32/model.onnx"][3:5] == ["100.00", "0.00"]
+    # agreement of all-zero labels: the share of pixels the reference labels 0, computed here
+    frames = scan_kamino(tiny_data).split("test")
+    _, images, _ = load_frames(frames, TINY_INPUT)
+    model = load_checkpoint(tiny_checkpoint).model.eval()
+    with torch.inference_mode():
+        labels = model(torch.from_numpy(normalise_batch(images))).argmax(1).numpy()
+    assert rows["zeros/model.onnx"][2] == str(len(frames))
+    assert float(rows["zeros/model.onnx"][3]) == pytest.approx(
+        100 * np.mean(labels == 0), abs=0.006
+    )
+    missing = _script("agreement.py", str(recipe), str(tmp_path / "nope.onnx"))
+    assert missing.returncode == 2 and "no such file" in missing.stderr

@@ -1,0 +1,67 @@
+"""Finished artefacts scored against their recipe's reference network, on any split of any data.
+
+    python benchmarks/agreement.py recipes/cm3_pruned_int8.yaml \
+        artifacts/cm3_pruned_int8/model.int8.onnx [more.onnx ...] [--data ROOT] [--splits val,test]
+
+A report scores its artefact on the data it was made from. This scores files already made, on
+other frames (a freshly generated set of another seed, a real Kamino root): the recipe names the
+reference (the PyTorch network of its checkpoint, the one its report compares with), and every file is
+run as its metadata says (a TensorRT file through the engine's stand-in) and compared with that
+reference frame by frame: pixel agreement, mIoU and headline mIoU drop, the worst condition.
+Nothing is trained or calibrated, so it is as cheap as two evaluations.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from cmsnet_export.log_setup import quiet_onnxruntime
+from cmsnet_export.metrics import miou_drop_pp
+from cmsnet_export.scoring import worst_condition
+from cmsnet_export.variants import RecipeVariants
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+    )
+    parser.add_argument(
+        "recipe", type=Path, help="the recipe whose reference the files are scored against"
+    )
+    parser.add_argument("artefacts", type=Path, nargs="+", help="ONNX files")
+    parser.add_argument(
+        "--data", type=Path, default=None, help="Kamino root (default: the recipe's)"
+    )
+    parser.add_argument("--splits", default="val,test")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    for path in args.artefacts:
+        if not path.is_file():
+            parser.error(f"{path}: no such file")
+    quiet_onnxruntime()
+    files = {f"{p.parent.name}/{p.name}": p for p in args.artefacts}
+    with RecipeVariants.opened(args.recipe, args.data, "cmsnet-agreement-") as v:
+        print(
+            f"\nagainst {v.recipe.model.arrangement or 'the reference'} on {v.base.data.source}\n"
+        )
+        print(
+            "| artefact | split | frames | pixel agreement % | mIoU drop pp | headline drop pp | worst condition pp |"
+        )
+        print("|---|---|---|---|---|---|---|")
+        for split in args.splits.split(","):
+            scored = v.score(files, split, args.threads)
+            reference = scored["reference"]
+            for name in files:
+                result = scored[name]
+                condition, drop = worst_condition(reference, result)
+                print(
+                    f"| {name} | {split} | {reference.frames} | {100 * (result.agreement or 0):.2f} | "
+                    f"{miou_drop_pp(reference.overall.miou, result.overall.miou) or 0:.2f} | "
+                    f"{miou_drop_pp(reference.overall.miou_headline, result.overall.miou_headline) or 0:.2f} | "
+                    f"{condition} {drop:.2f} |"
+                )
+
+
+if __name__ == "__main__":
+    main()
