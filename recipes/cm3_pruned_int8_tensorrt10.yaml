@@ -1,4 +1,5 @@
-# The pruned CM3 of cm3_pruned_int8 (the same search, refit and distillation) for TensorRT 10, quantized
+# CM3 pruned as in cm3_pruned_int8 (the same search, refit and distillation settings; the CPU-minute
+# budget fixes its step count on the machine that runs it) for TensorRT 10, quantized
 # as cm3_int8_tensorrt10: fewer MACs is what speeds up every GPU, INT8 or not. Measured against
 # the unpruned PyTorch CM3: docs/quantization.md#tensorrt-86--10-target-tensorrt
 name: cm3_pruned_int8_tensorrt10

@@ -1,4 +1,4 @@
-# The pruned CM3 of cm3_pruned_int8 (half the conv MACs: Pascal's INT8 gains little, fewer MACs
+# CM3 pruned as in cm3_pruned_int8 (the same settings; half the conv MACs: Pascal's INT8 gains little, fewer MACs
 # carry) in INT8 for the Drive PX2's discrete GPU (Pascal GP106, DP4A; FP16 is refused there), whose
 # TensorRT is 4.x or 5.x. The board builds from the layer program (network.json/.weights/.ranges)
 # with the kit's generated C++ builder; model.int8.onnx is the interpreter's INT8 stand-in whose

@@ -58,12 +58,17 @@ def test_quantization_benchmark_builds_the_rows_it_is_given(
     assert len(table) == 1 and table[0].count("|") == 15  # 14 columns, lowest conditions included
 
 
+def _fp32_run(checkpoint: Path, data: Path, folder: Path) -> tuple[Path, Path]:
+    """The exact FP32 recipe run into ``folder``: (its recipe, its model.onnx)."""
+    recipe = write_recipe(folder / "fp32.yaml", checkpoint, data, EXACT)
+    main([str(recipe), "--out", str(folder)])
+    return recipe, folder / "fp32" / "model.onnx"
+
+
 def test_side_by_side_times_artefacts_in_one_loop(
     tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
 ) -> None:
-    recipe = write_recipe(tmp_path / "fp32.yaml", tiny_checkpoint, tiny_data, EXACT)
-    main([str(recipe), "--out", str(tmp_path)])
-    first = tmp_path / "fp32" / "model.onnx"
+    _, first = _fp32_run(tiny_checkpoint, tiny_data, tmp_path)
     twin = tmp_path / "twin" / "model.onnx"
     twin.parent.mkdir()
     shutil.copy(first, twin)
@@ -100,9 +105,7 @@ def test_agreement_scores_finished_files_against_the_recipe_reference(
     from cmsnet_export.checkpoint import load_checkpoint
     from cmsnet_export.data import load_frames, normalise_batch, scan_kamino
 
-    recipe = write_recipe(tmp_path / "fp32.yaml", tiny_checkpoint, tiny_data, EXACT)
-    main([str(recipe), "--out", str(tmp_path)])
-    exact = tmp_path / "fp32" / "model.onnx"
+    recipe, exact = _fp32_run(tiny_checkpoint, tiny_data, tmp_path)
     # the same graph with class 0's classifier bias raised: it labels every pixel 0
     graph = onnx.load(str(exact))
     classifier = [n for n in graph.graph.node if n.op_type == "Conv"][-1]

@@ -156,9 +156,9 @@ def _protected(model: nn.Module, patterns: list[str]) -> set[nn.Module]:
 
 def _importance(config: PruneConfig, model: CMSNet, ctx: StepContext) -> tp.importance.Importance:
     if config.importance in ("l1", "group_norm"):
-        # Torch-Pruning sums each channel's norm over every coupled layer (the expand conv's
-        # outputs, its BN, the depthwise conv, the projection's inputs); group_norm is its
-        # GroupNormPruner's ranking, the squared L2 norm
+        # Torch-Pruning sums each channel's norm over the coupled layers it scores (the expand
+        # conv's outputs, both BNs, the projection's inputs; not the depthwise weights);
+        # group_norm is its GroupNormPruner's ranking, the squared L2 norm
         return tp.importance.GroupMagnitudeImportance(p=1 if config.importance == "l1" else 2)
     if config.importance == "bn_scale":
         if not any(isinstance(m, nn.BatchNorm2d) for m in model.modules()):
