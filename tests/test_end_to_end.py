@@ -188,7 +188,9 @@ def test_the_condition_bound_on_the_real_reports(runs) -> None:
         low, high = versus["interval"]
         assert quantile(0.03) - 1e-9 <= low <= quantile(0.07) + 1e-9, (name, low, values, cdf)
         assert quantile(0.93) - 1e-9 <= high <= quantile(0.97) + 1e-9, (name, high, values, cdf)
-        below, above = float(probs[values < 0].sum()), float(probs[values > 0].sum())
+        # the interval holds 0 when at least 5 % of the mass lies on each side of it, 0 itself
+        # counted on both (a pair whose differences are often exactly 0 is a tie)
+        below, above = float(probs[values <= 0].sum()), float(probs[values >= 0].sum())
         if min(below, above) >= 0.07 or min(below, above) <= 0.03:  # decided: 2,000 draws agree
             assert versus["tied"] is (min(below, above) >= 0.07), (name, below, above)
             decided.append(name)
