@@ -5,7 +5,9 @@ from __future__ import annotations
 import copy
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import onnx
@@ -491,6 +493,20 @@ def _conv_outputs(model: object, names: list[str], x: torch.Tensor) -> dict[str,
     return seen
 
 
+def _remove_then_prune(
+    checkpoint: Path, data: Path, tmp_path: Path, steps: str
+) -> tuple[Any, Callable[[], dict]]:
+    """A context for ``steps`` (remove, prune, ...) and a call that runs its first two steps and
+    returns the prune step's checks; the caller may change the context in between."""
+    recipe, _ = load_recipe(write_recipe(tmp_path / "r.yaml", checkpoint, data, steps))
+    ctx = build_context(recipe, tmp_path / "work", log=lambda _: None)
+
+    def run() -> dict:
+        return [STEPS[s.name].apply(s.config, ctx) for s in recipe.steps[:2]][-1].checks
+
+    return ctx, run
+
+
 @pytest.mark.parametrize("reconstruct", [False, True])
 def test_reconstruction_refits_the_convs_that_lost_inputs(
     tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, reconstruct: bool
@@ -503,10 +519,9 @@ def test_reconstruction_refits_the_convs_that_lost_inputs(
         f"  - remove: {{softmax: argmax, dropout: true}}\n  - prune: {{ratio: 0.5{option}}}\n"
         "  - export: {opset: 17}\n"
     )
-    recipe, _ = load_recipe(write_recipe(tmp_path / "r.yaml", tiny_checkpoint, tiny_data, steps))
-    ctx = build_context(recipe, tmp_path / "work", log=lambda _: None)
+    ctx, prune = _remove_then_prune(tiny_checkpoint, tiny_data, tmp_path, steps)
     unpruned = copy.deepcopy(ctx.model)
-    report = [STEPS[s.name].apply(s.config, ctx) for s in recipe.steps[:2]][-1].checks
+    report = prune()
     whole = dict(unpruned.named_modules())
     refit = [n for n, m in ctx.model.named_modules() if isinstance(m, torch.nn.Conv2d)
              and m.kernel_size == (1, 1) and m.groups == 1
@@ -550,14 +565,13 @@ def test_searched_ratios_meet_the_mac_target_and_prune_the_insensitive_group_mos
         "  - prune: {macs: 0.7, search: {ratios: [0.5, 0.75], frames: 1}}\n"
         "  - export: {opset: 17}\n"
     )
-    recipe, _ = load_recipe(write_recipe(tmp_path / "r.yaml", tiny_checkpoint, tiny_data, steps))
-    ctx = build_context(recipe, tmp_path / "work", log=lambda _: None)
+    ctx, prune = _remove_then_prune(tiny_checkpoint, tiny_data, tmp_path, steps)
     bn = dict(ctx.model.named_modules())["backbone.blocks.3.conv.2.1"]
     with torch.no_grad():
         bn.weight.zero_()
         bn.bias.zero_()
     whole = sum(r.macs for r in layer_table(ctx.model, TINY_INPUT))
-    checks = [STEPS[s.name].apply(s.config, ctx) for s in recipe.steps[:2]][-1].checks
+    checks = prune()
     search = checks["search"]
     kept = sum(r.macs for r in layer_table(ctx.model, TINY_INPUT)) / whole
     assert kept == pytest.approx(search["macs_share"]) and kept <= 0.7
@@ -584,8 +598,7 @@ def test_the_search_refits_its_candidates_on_refit_frames_and_the_result_on_all(
         "  - prune: {macs: 0.7, reconstruct: {frames: 4, held_out: 1, positions: 256}, "
         "search: {ratios: [0.75], frames: 1, refit_frames: 2}}\n  - export: {opset: 17}\n"
     )
-    recipe, _ = load_recipe(write_recipe(tmp_path / "r.yaml", tiny_checkpoint, tiny_data, steps))
-    ctx = build_context(recipe, tmp_path / "work", log=lambda _: None)
+    _, prune = _remove_then_prune(tiny_checkpoint, tiny_data, tmp_path, steps)
     captured: list[tuple[str, int]] = []  # (input or output, frames) of every capture pass
     real = reconstruction._capture
 
@@ -594,7 +607,7 @@ def test_the_search_refits_its_candidates_on_refit_frames_and_the_result_on_all(
         return real(model, names, batches, what, config)
 
     monkeypatch.setattr(reconstruction, "_capture", spy)
-    checks = [STEPS[s.name].apply(s.config, ctx) for s in recipe.steps[:2]][-1].checks
+    checks = prune()
     inputs = [n for what, n in captured if what == "input"]
     layers = len(checks["reconstruction"]["layers"])
     final = inputs.index(4)  # the first pass of the final refit: four fit frames, one held out
