@@ -27,8 +27,8 @@ import torch_pruning as tp
 from cmsnet_export.log_setup import quiet_onnxruntime
 from cmsnet_export.metrics import miou_drop_pp
 from cmsnet_export.models.cmsnet import CMSNet
+from cmsnet_export.models.counting import count_macs
 from cmsnet_export.onnx_graph import conv_macs
-from cmsnet_export.prune_search import macs_of
 from cmsnet_export.reconstruction import ReconstructConfig
 from cmsnet_export.scoring import Evaluation, worst_condition
 from cmsnet_export.steps import STEPS
@@ -175,7 +175,7 @@ def _plain_torch_pruning(
     classifier's outputs is prunable (block outputs too, across the residuals), one ratio
     everywhere, ranked by the group L2 norm (its GroupNormPruner's criterion), no refit; the
     ratio is bisected so the conv MACs meet ``share``. Returns the pruned copy and the ratio."""
-    whole = macs_of(model, input_size)
+    whole = count_macs(model, input_size)
 
     def pruned(ratio: float) -> CMSNet:
         candidate = copy.deepcopy(model)
@@ -194,7 +194,9 @@ def _plain_torch_pruning(
     low, high = 0.0, 0.9
     for _ in range(PEER_BISECTIONS):
         mid = (low + high) / 2
-        low, high = (low, mid) if macs_of(pruned(mid), input_size) <= share * whole else (mid, high)
+        low, high = (
+            (low, mid) if count_macs(pruned(mid), input_size) <= share * whole else (mid, high)
+        )
     return pruned(high), high
 
 

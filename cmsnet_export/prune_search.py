@@ -11,19 +11,24 @@ minimises ``sensitivity + λ · MACs`` (sensitivities add to first order for sma
 bisected until the network as pruned with those ratios meets the target. The MACs are counted on
 the pruned network itself, so coupled groups (the pyramid and the projection share a conv) are
 counted as they are.
+
+MACs are not time on a CPU (``conv_latency``): with ``price: latency`` each group's cost is the
+network's predicted conv time with that group pruned (ONNX Runtime's INT8 kernel timed at every
+conv's shape on this machine), and ``latency`` bounds that time as ``macs`` bounds the MACs.
 """
 
 from __future__ import annotations
 
 import copy
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import nn
 
+from .conv_latency import ConvTimer
 from .models.counting import layer_table
 
 #: bisection steps on λ (its range spans 1e-12…1e3 of sensitivity per MAC)
@@ -45,10 +50,42 @@ class SearchConfig(BaseModel):
         description="with prune.reconstruct: the candidates are refit on this many of its "
         "frames (fewer: a cheaper search; default: all of them, as the final refit)",
     )
+    price: Literal["macs", "latency"] = Field(
+        "macs",
+        description="what a group's cut is priced in: conv MACs, or the convs' predicted time "
+        "(ONNX Runtime's INT8 kernels timed at each conv's shape on this CPU)",
+    )
+    latency: float | None = Field(
+        None,
+        gt=0,
+        lt=1,
+        description="with price latency: keep at most this share of the convs' predicted time "
+        "as well as prune.macs of their MACs",
+    )
+
+    @model_validator(mode="after")
+    def _latency_is_priced(self) -> SearchConfig:
+        if self.latency is not None and self.price != "latency":
+            raise ValueError("search.latency bounds the predicted time: set price: latency")
+        return self
 
 
-def macs_of(model: nn.Module, input_size: tuple[int, int]) -> int:
-    return sum(r.macs for r in layer_table(model, input_size))
+#: what a candidate network costs: its conv MACs ("macs") and, priced by latency, its convs'
+#: predicted time in ms ("ms")
+Cost = Callable[[nn.Module], dict[str, float]]
+
+
+def network_cost(input_size: tuple[int, int], timer: ConvTimer | None) -> Cost:
+    """The search's cost of a network: its MACs, and its predicted conv time when ``timer``."""
+
+    def cost(model: nn.Module) -> dict[str, float]:
+        rows = layer_table(model, input_size)
+        out = {"macs": float(sum(r.macs for r in rows))}
+        if timer is not None:
+            out["ms"] = timer.network(rows)
+        return out
+
+    return cost
 
 
 def log_probs(model: nn.Module, batches: list[torch.Tensor]) -> list[torch.Tensor]:
@@ -75,70 +112,83 @@ def measure_sensitivities(
     config: SearchConfig,
     prune: Callable[[nn.Module, dict[str, float]], None],
     batches: list[torch.Tensor],
-    input_size: tuple[int, int],
+    cost: Cost,
     log: Callable[[str], None] = lambda _: None,
 ) -> dict[str, dict[float, dict[str, float]]]:
-    """group → ratio → {"kl", "macs"}: each group pruned alone (``prune(copy, {group: r})``
-    prunes, and refits, a copy in place); ratio 0 is the unpruned network."""
-    whole = macs_of(model, input_size)
+    """group → ratio → {"kl"} and the network's ``cost``: each group pruned alone
+    (``prune(copy, {group: r})`` prunes, and refits, a copy in place); ratio 0 is the unpruned
+    network."""
+    whole = cost(model)
     reference = log_probs(model, batches)
     out: dict[str, dict[float, dict[str, float]]] = {}
     for group in groups:
-        out[group] = {0.0: {"kl": 0.0, "macs": float(whole)}}
+        out[group] = {0.0: {"kl": 0.0, **whole}}
         for ratio in config.ratios:
             candidate = copy.deepcopy(model)
             prune(candidate, {group: ratio})
             out[group][ratio] = {
                 "kl": sensitivity(reference, candidate, batches),
-                "macs": float(macs_of(candidate, input_size)),
+                **cost(candidate),
             }
         worst = max(config.ratios)
         log(f"prune: sensitivity of {group} at {worst:g}: KL {out[group][worst]['kl']:.2e}")
     return out
 
 
-def _choose(table: dict[str, dict[float, dict[str, float]]], price: float) -> dict[str, float]:
+def _choose(
+    table: dict[str, dict[float, dict[str, float]]], price: float, key: str
+) -> dict[str, float]:
     return {
-        group: min(rows, key=lambda r: rows[r]["kl"] + price * rows[r]["macs"])
+        group: min(rows, key=lambda r: rows[r]["kl"] + price * rows[r][key])
         for group, rows in table.items()
     }
 
 
 def choose_ratios(
     table: dict[str, dict[float, dict[str, float]]],
-    target_macs: float,
-    macs_with: Callable[[dict[str, float]], float],
-) -> tuple[dict[str, float], float]:
-    """The least sensitive choice whose real MACs (``macs_with(ratios)``) meet ``target_macs``:
-    λ bisected on a log scale; returns (ratios, their MACs). The largest ratios everywhere are
-    the last resort; if even they miss the target, they are returned and the caller says so."""
+    key: str,
+    fits: Callable[[dict[str, float]], bool],
+) -> dict[str, float]:
+    """The least sensitive choice that ``fits`` (the targets, checked on the network as pruned
+    with it), λ per unit of ``key`` ("macs" or "ms") bisected on a log scale. The largest ratios
+    everywhere are the last resort; if even they do not fit they are returned and the caller
+    says so."""
     low, high = 1e-18, 1e3
-    best = _choose(table, high)
-    best_macs = macs_with(best)
-    if best_macs > target_macs:
-        return best, best_macs
+    best = _choose(table, high, key)
+    if not fits(best):
+        return best
     for _ in range(BISECTIONS):
         mid = (low * high) ** 0.5
-        ratios = _choose(table, mid)
-        macs = macs_with(ratios)
-        if macs <= target_macs:
-            high, best, best_macs = mid, ratios, macs
+        ratios = _choose(table, mid, key)
+        if fits(ratios):
+            high, best = mid, ratios
         else:
             low = mid
-    return best, best_macs
+    return best
 
 
 def search_report(
     table: dict[str, dict[float, dict[str, float]]],
     ratios: dict[str, float],
-    target_share: float,
-    achieved_share: float,
+    targets: dict[str, float],
+    shares: dict[str, float],
     config: SearchConfig,
     frames: list[str],
 ) -> dict[str, Any]:
-    return {
-        "target_macs_share": target_share,
-        "macs_share": achieved_share,
+    """``targets`` and ``shares``: the bound and the pruned network's share of the unpruned
+    one's, by cost ("macs", and "ms" when priced by latency)."""
+    out: dict[str, Any] = {
+        "price": config.price,
+        "target_macs_share": targets["macs"],
+        "macs_share": shares["macs"],
+    }
+    if "ms" in shares:
+        out["target_latency_share"] = targets.get("ms")
+        out["latency_share"] = shares["ms"]  # predicted: the convs' kernels timed alone
+        out["latency_ms"] = {
+            group: {f"{r:g}": rows[r]["ms"] for r in sorted(rows)} for group, rows in table.items()
+        }
+    return out | {
         "split": config.split,
         "frames": frames,
         "chosen": ratios,

@@ -588,6 +588,56 @@ def test_searched_ratios_meet_the_mac_target_and_prune_the_insensitive_group_mos
     assert search["frames"] and set(search["frames"]) <= val  # fitted on val only
 
 
+class _SlowBlock:
+    """A stand-in ``ConvTimer``: every conv costs its MACs in ns, block 4's 40× that (a block
+    whose MACs are slow, as the stride-4 depthwise convs are on a CPU)."""
+
+    def __init__(self) -> None:
+        pass
+
+    def network(self, rows: list[Any]) -> float:
+        return sum(r.macs * (40 if r.name.startswith("backbone.blocks.4.") else 1) for r in rows)
+
+
+@pytest.mark.parametrize("price, bound", [("macs", None), ("latency", None), ("latency", 0.5)])
+def test_a_search_priced_by_latency_cuts_the_slow_block_and_meets_its_time_bound(
+    tiny_data: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    price: str,
+    bound: float | None,
+) -> None:
+    """Priced by MACs the search leaves block 4 (sensitive, few MACs) whole or nearly; priced by
+    a timer that finds its convs slow, it cuts block 4 hardest for the same MAC target; with a
+    time bound the network as pruned keeps at most that share of the time (recomputed here from
+    the pruned model's layers)."""
+    from cmsnet_export.steps import prune as prune_step
+
+    monkeypatch.setattr(prune_step, "ConvTimer", _SlowBlock)
+    latency = f", latency: {bound}" if bound else ""
+    steps = (
+        "  - remove: {softmax: argmax, dropout: true}\n"
+        f"  - prune: {{macs: 0.8, search: {{ratios: [0.5, 0.75], frames: 1, price: {price}"
+        f"{latency}}}}}\n  - export: {{opset: 17}}\n"
+    )
+    checkpoint = shipped_cm3_at(TINY_INPUT, tmp_path)
+    ctx, prune = _remove_then_prune(checkpoint, tiny_data, tmp_path, steps)
+    whole = _SlowBlock().network(layer_table(ctx.model, TINY_INPUT))
+    search = prune()["search"]
+    kept = _SlowBlock().network(layer_table(ctx.model, TINY_INPUT)) / whole
+    assert search["price"] == price and search["macs_share"] <= 0.8
+    if price == "macs":
+        assert search["chosen"]["blocks.4"] < 0.75 and "latency_share" not in search
+        assert kept > 0.5  # what the latency bound must force below
+        return
+    assert search["latency_share"] == pytest.approx(kept)
+    if bound is None:
+        assert search["chosen"]["blocks.4"] == 0.75
+        assert search["macs_share"] > 0.7  # the MAC target binds, not a far larger cut
+    else:
+        assert kept <= bound and search["target_latency_share"] == bound
+
+
 def test_the_search_refits_its_candidates_on_refit_frames_and_the_result_on_all(
     tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -23,6 +23,11 @@ class LayerCount:
     out_shape: tuple[int, ...]
     params: int
     macs: int
+    kernel: tuple[int, int]
+    stride: tuple[int, int]
+    padding: tuple[int, int]
+    dilation: tuple[int, int]
+    groups: int
 
 
 def count_params(model: nn.Module) -> int:
@@ -48,6 +53,11 @@ def conv_macs(conv: nn.Conv2d, out_shape: torch.Size) -> int:
     return int(out_shape[1] * out_shape[2] * out_shape[3]) * per_output
 
 
+def _pair(value: object) -> tuple[int, int]:
+    assert isinstance(value, tuple) and len(value) == 2, value  # "same" padding is not used
+    return (int(value[0]), int(value[1]))
+
+
 def layer_table(model: nn.Module, input_size: tuple[int, int]) -> list[LayerCount]:
     """Run one frame through the model and record each conv's shapes, params and MACs."""
     rows: list[LayerCount] = []
@@ -70,6 +80,11 @@ def layer_table(model: nn.Module, input_size: tuple[int, int]) -> list[LayerCoun
                         out_shape=tuple(output.shape[1:]),
                         params=sum(p.numel() for p in mod.parameters()),
                         macs=conv_macs(mod, output.shape),
+                        kernel=_pair(mod.kernel_size),
+                        stride=_pair(mod.stride),
+                        padding=_pair(mod.padding),
+                        dilation=_pair(mod.dilation),
+                        groups=mod.groups,
                     )
                 )
 

@@ -27,6 +27,7 @@ import torch_pruning as tp
 from pydantic import Field, field_validator, model_validator
 from torch import nn
 
+from ..conv_latency import ConvTimer
 from ..data.kamino import normalise_batch
 from ..errors import RecipeError
 from ..models.cmsnet import CMSNet
@@ -35,8 +36,8 @@ from ..models.mobilenetv2 import InvertedResidual, MobileNetV2Backbone
 from ..prune_search import (
     SearchConfig,
     choose_ratios,
-    macs_of,
     measure_sensitivities,
+    network_cost,
     search_report,
 )
 from ..reconstruction import ReconstructConfig, UnprunedOutputs, reconstruct
@@ -292,34 +293,52 @@ def _search(
         if outputs is not None:
             reconstruct(candidate, outputs, measure=False)
 
-    whole = macs_of(model, ctx.input_size)
-    counted: dict[tuple[float, ...], float] = {}
+    assert config.macs is not None
+    cost = network_cost(ctx.input_size, ConvTimer() if search.price == "latency" else None)
+    whole = cost(model)
+    targets = {"macs": config.macs * whole["macs"]}
+    if search.latency is not None:
+        targets["ms"] = search.latency * whole["ms"]
+    counted: dict[tuple[float, ...], dict[str, float]] = {}
 
-    def macs_with(ratios: dict[str, float]) -> float:
+    def cost_with(ratios: dict[str, float]) -> dict[str, float]:
         key = tuple(ratios[g] for g in groups)
         if key not in counted:
             candidate = copy.deepcopy(model)
             _prune_with(config, ctx, candidate, ratios)
-            counted[key] = float(macs_of(candidate, ctx.input_size))
+            counted[key] = cost(candidate)
         return counted[key]
 
-    assert config.macs is not None
-    floor = macs_with(dict.fromkeys(groups, max(search.ratios)))
-    if floor > config.macs * whole:  # before the search's cost
-        raise RecipeError(
-            f"prune.macs: {config.macs:g} of the conv MACs is out of reach with ratios up to "
-            f"{max(search.ratios):g} in every group ({floor / whole:.3f} at most); add a larger "
-            "ratio to prune.search.ratios"
-        )
+    def fits(ratios: dict[str, float]) -> bool:
+        costs = cost_with(ratios)
+        return all(costs[k] <= bound for k, bound in targets.items())
+
+    floor = cost_with(dict.fromkeys(groups, max(search.ratios)))
+    for key, bound in targets.items():  # before the search's cost
+        if floor[key] > bound:
+            what = "prune.macs" if key == "macs" else "prune.search.latency"
+            share = bound / whole[key]
+            raise RecipeError(
+                f"{what}: {share:g} of the convs' {'MACs' if key == 'macs' else 'time'} is out "
+                f"of reach with ratios up to {max(search.ratios):g} in every group "
+                f"({floor[key] / whole[key]:.3f} at most); add a larger ratio to "
+                "prune.search.ratios"
+            )
     ctx.log(
         f"prune: sensitivity of {len(groups)} groups at ratios {search.ratios} on "
-        f"{len(batches)} {search.split} frame(s)"
+        f"{len(batches)} {search.split} frame(s), priced by {search.price}"
     )
-    table = measure_sensitivities(model, groups, search, prune, batches, ctx.input_size, ctx.log)
-    ratios, macs = choose_ratios(table, config.macs * whole, macs_with)
+    table = measure_sensitivities(model, groups, search, prune, batches, cost, ctx.log)
+    key = "ms" if search.price == "latency" else "macs"
+    ratios = choose_ratios(table, key, fits)
     chosen = {g: ratios.get(g, 0.0) for g in groups}
-    ctx.log(f"prune: searched ratios keep {100 * macs / whole:.1f} % of the conv MACs")
-    return chosen, search_report(table, chosen, config.macs, macs / whole, search, names)
+    shares = {k: v / whole[k] for k, v in cost_with(chosen).items()}
+    ctx.log(
+        f"prune: searched ratios keep {100 * shares['macs']:.1f} % of the conv MACs"
+        + (f", {100 * shares['ms']:.1f} % of their predicted time" if "ms" in shares else "")
+    )
+    shares_of_targets = {k: v / whole[k] for k, v in targets.items()}
+    return chosen, search_report(table, chosen, shares_of_targets, shares, search, names)
 
 
 def _prune_with(
