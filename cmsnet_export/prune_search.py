@@ -53,7 +53,8 @@ class SearchConfig(BaseModel):
     price: Literal["macs", "latency"] = Field(
         "macs",
         description="what a group's cut is priced in: conv MACs, or the convs' predicted time "
-        "(ONNX Runtime's INT8 kernels timed at each conv's shape on this CPU)",
+        "(ONNX Runtime's INT8 kernels timed at each conv's shape on this CPU; experimental: "
+        "inside the search the times disagree with a fresh process's, docs/pruning.md)",
     )
     latency: float | None = Field(
         None,
