@@ -19,10 +19,9 @@ runs' ``samples_ms`` (report.html's histograms); a trimmed report is about 60 KB
 
 A report made from other settings than its recipe file's is marked † in the tables, so a changed
 recipe shows until its report is refreshed. The rule (:func:`recipe_differences`): a report is
-current when its ``recipe_sha256`` is the file's (the fast path), or else when every value the
-file sets explicitly (``yaml.safe_load`` of the file as it is now) equals the one the report's run
-recorded under ``report["recipe"]``, recursively: a mapping's keys the file leaves out are not
-compared (so a field the schema gains later, with its default, leaves old reports current), a list
+current when every value the file sets explicitly (``yaml.safe_load`` of the file as it is now)
+equals the one the report's run recorded under ``report["recipe"]``, recursively: a mapping's
+keys the file leaves out are not compared (so a field the schema gains later, with its default, leaves old reports current), a list
 is compared item by item and in order (the steps: the same steps in the same order, each step's
 options the file writes equal to the ones the run had), numbers by value, and ``true`` is not ``1``.
 Comments, formatting, key order and the defaults the file leaves unwritten therefore do not count.
@@ -208,13 +207,12 @@ def recipe_differences(recipe: Path, report: Mapping[str, Any]) -> list[str]:
     """Why ``report`` is not what ``recipe`` (the file as it is now) asks for: one line per
     setting the file writes whose value the report's run did not have; empty when it is current.
 
-    Equal bytes (``recipe_sha256``) are current without reading further; otherwise each value
-    the file sets explicitly is compared with ``report["recipe"]`` as the module docstring says.
+    Each value the file sets explicitly is compared with ``report["recipe"]`` as the module
+    docstring says, even when the file's bytes are the run's (``recipe_sha256``): equal bytes
+    still name weights that may have been retrained since.
     """
     if not recipe.is_file():
         return [f"no recipe file {recipe.name}"]
-    if report.get("recipe_sha256") == sha256(recipe):
-        return []
     try:
         raw = yaml.safe_load(recipe.read_text(encoding="utf-8"))
     except (yaml.YAMLError, UnicodeDecodeError) as exc:

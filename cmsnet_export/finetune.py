@@ -77,7 +77,16 @@ class FinetuneOptions(BaseModel):
         description="instead of epochs or steps: a budget of CPU minutes (all threads); the "
         "step count it buys is measured on the first steps and then fixed",
     )
-    lr: float = Field(0.001, gt=0, description="start rate, poly decay")
+    lr: float = Field(0.001, gt=0, description="peak rate, poly decay")
+    warmup_steps: int = Field(
+        0,
+        ge=0,
+        description="the rate rises linearly from lr/N to lr over the first N steps: a pruned "
+        "network's first gradients are large, and without it SGD above 0.001 diverged",
+    )
+    max_grad_norm: float | None = Field(
+        None, gt=0, description="clip the gradients' global L2 norm to this before each step"
+    )
     optimizer: Literal["sgd", "adam"] = Field(
         "sgd",
         description="sgd (momentum 0.9) for recovery; adam for QAT, where weights, scales and "
@@ -310,6 +319,8 @@ def _train(run: _Run, state: dict[str, Any]) -> tuple[int | None, torch.Tensor]:
             idx = rng.choice(len(run.images), size=size, replace=False)
             x, y = augment_batch(run.images[idx], run.labels[idx], run.augment, rng)
             decay = (1 - step / run.total) ** 0.9 if run.total else 1.0  # the budget's probe
+            if config.warmup_steps:
+                decay *= min(1.0, (step + 1) / config.warmup_steps)
             for group in run.optimizer.param_groups:
                 group["lr"] = config.lr * decay
             loss = _loss(config, model, teacher, x, y)
@@ -317,6 +328,8 @@ def _train(run: _Run, state: dict[str, Any]) -> tuple[int | None, torch.Tensor]:
                 return step + 1, loss
             run.optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            if config.max_grad_norm:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), config.max_grad_norm)
             run.optimizer.step()
             step += 1
             bar.update(task, advance=1, info=f"loss {loss.item():.4f}")

@@ -18,7 +18,9 @@ steps:
   - prune: {macs: 0.5, importance: l1, round_to: 8, reconstruct: {}, search: {ratios: [0.25, 0.5, 0.75], frames: 4, split: val}}
   - finetune:
       cpu_minutes: 20     # the budget is what it costs: docs/pruning.md#recovery-finetune
-      lr: 0.001           # 0.01 diverged: docs/pruning.md#recovery-finetune
+      lr: 0.01            # with the warm-up and clipping: docs/pruning.md#the-learning-rate
+      warmup_steps: 60
+      max_grad_norm: 1.0
       targets: distill
       temperature: 2.0
       features: 1.0       # feature distillation at the 17 block outputs

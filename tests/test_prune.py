@@ -739,6 +739,37 @@ def test_a_cpu_minute_budget_sets_the_steps_and_resumes_to_the_same_artefact(
         assert a["kl"] == pytest.approx(b["kl"], rel=1e-4, abs=1e-7)
 
 
+def test_warmup_scales_the_first_step_and_clipping_bounds_it(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    """One SGD step moves the weights by lr × the gradient (momentum has nothing yet): with
+    ``warmup_steps: 4`` by a quarter of the plain step, with ``max_grad_norm: c`` by lr × c in
+    global norm (the tiny network's gradient is far larger than c; a large lr keeps the step far above
+    fp32's rounding of the weights)."""
+
+    def moved(options: str) -> np.ndarray:
+        steps = (
+            "  - prune: {ratio: 0.5}\n"
+            f"  - finetune: {{steps: 1, batch_size: 2, crop: null, val: null, lr: 5.0{options}}}\n"
+            "  - export: {}\n"
+        )
+        recipe = write_recipe(tmp_path / "t.yaml", tiny_checkpoint, tiny_data, steps)
+        ctx = build_context(load_recipe(recipe)[0], tmp_path)
+        config = load_recipe(recipe)[0].steps
+        STEPS["prune"].apply(config[0].config, ctx)
+        before = torch.cat([p.detach().flatten() for p in ctx.model.parameters()])
+        STEPS["finetune"].apply(config[1].config, ctx)
+        after = torch.cat([p.detach().flatten() for p in ctx.model.parameters()])
+        return (after - before).numpy()
+
+    plain, warm = moved(""), moved(", warmup_steps: 4")
+    assert np.linalg.norm(plain) > 100 * 5.0 * 1e-4
+    # the same direction at a quarter of the length (element-wise, fp32 rounding of w + Δ − w)
+    assert np.dot(plain, warm) / np.linalg.norm(plain) / np.linalg.norm(warm) > 0.9999
+    assert np.linalg.norm(warm) == pytest.approx(np.linalg.norm(plain) / 4, rel=1e-3)
+    assert np.linalg.norm(moved(", max_grad_norm: 1.0e-4")) == pytest.approx(5.0 * 1e-4, rel=1e-3)
+
+
 def test_feature_distillation_adds_the_block_outputs_distance(tiny_checkpoint: Path) -> None:
     """``features: β`` adds β × the mean over blocks of MSE(student, teacher) / var(teacher) of
     the backbone's block outputs to the KL, computed here with hooks of our own."""
