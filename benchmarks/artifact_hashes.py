@@ -32,7 +32,14 @@ from cmsnet_export.models import ArrangementConfig, build
 from cmsnet_export.pipeline import run_recipe
 
 REPO = Path(__file__).resolve().parent.parent
-CAPS = {"frames": 4, "count": 4, "generated": 4, "recalibrate_bn": 4, "epochs": 1, "batch": 2}
+CAPS: dict[str, float] = {
+    "frames": 4,
+    "count": 4,
+    "generated": 4,
+    "recalibrate_bn": 4,
+    "epochs": 1,
+    "batch": 2,
+}
 # an accuracy budget loosened so that a network at 96×160 on 13 val frames can meet it after a
 # few rounds: the budget's artefact is then written, and compared, too
 CAPS |= {"min_pixel_agreement": 0.9, "max_excluded": 12}

@@ -3,11 +3,13 @@
     python benchmarks/pruning.py recipes/cm3_pruned_int8.yaml [--ratios 0.2,0.35,0.5]
         [--importance l1,bn_scale,taylor] [--iterations 100] [--plot pruning.png] [--data ROOT]
         [--reconstruct] [--macs 0.5] [--peer 0.5] [--no-distill]
+        [--finetunes '[{"lr": 0.001, "steps": 420}, {"lr": 0.01, "steps": 420}]']
 
 Every variant starts from the recipe's checkpoint and runs the recipe's own ``remove``, ``prune``
 (ratio and importance swept), ``finetune`` (its settings as written, BN recalibration included, or
-nothing at all for the "no distill" row) and ``fuse_bn`` + ``export`` steps, so a row is what the
-recipe would ship in FP32 at that point. Accuracy is against the unpruned PyTorch FP32 reference:
+nothing at all for the "no distill" row; ``--finetunes`` runs changed copies of it instead, each
+from the same pruned weights) and ``fuse_bn`` + ``export`` steps, so a row is what the recipe would
+ship in FP32 at that point. Accuracy is against the unpruned PyTorch FP32 reference:
 the "choose on" columns on the val split (``--choose-on``), the others on the recipe's eval frames,
 so a row picked by its val numbers is reported on frames the choice never saw. Latency is ONNX
 Runtime, all variants timed interleaved in one loop so machine drift hits them alike. Prints a
@@ -18,11 +20,13 @@ from __future__ import annotations
 
 import argparse
 import copy
+import json
 from pathlib import Path
 from typing import Any
 
 import torch
 import torch_pruning as tp
+from pydantic import ValidationError
 
 from cmsnet_export.log_setup import quiet_onnxruntime
 from cmsnet_export.metrics import miou_drop_pp
@@ -33,8 +37,12 @@ from cmsnet_export.reconstruction import ReconstructConfig
 from cmsnet_export.scoring import Evaluation, worst_condition
 from cmsnet_export.steps import STEPS
 from cmsnet_export.steps.base import StepContext
+from cmsnet_export.steps.finetune import FinetuneConfig
 from cmsnet_export.steps.prune import PruneConfig
 from cmsnet_export.variants import RecipeVariants
+
+#: the finetune fields that set how long it trains: a change giving one replaces the recipe's
+LENGTHS = {"epochs", "steps", "cpu_minutes"}
 
 #: bisection steps on the peer's one ratio (0…0.9: to within 0.001)
 PEER_BISECTIONS = 10
@@ -65,10 +73,20 @@ def main() -> None:
         "--no-distill", action="store_true", help="only the un-tuned rows (no fine-tune at all)"
     )
     parser.add_argument(
+        "--finetunes",
+        type=json.loads,
+        default=[{}],
+        help="JSON list, each a change to the recipe's finetune config (one level deep: frames "
+        "keeps the recipe's other fields; epochs, steps or cpu_minutes replaces the recipe's "
+        "length), each a distilled row from the same pruned weights, e.g. "
+        '\'[{"lr": 0.001, "steps": 420}, {"lr": 0.01, "warmup_steps": 60, "steps": 420}]\' '
+        "(default: the recipe's as written)",
+    )
+    parser.add_argument(
         "--reconstruct",
         action="store_true",
-        help="each variant also with prune.reconstruct (the least-squares refit: the recipe's "
-        "settings, or the defaults)",
+        help="each variant both without and with prune.reconstruct (the least-squares refit: the "
+        "recipe's settings, or the defaults); without it, as the recipe's prune step has it",
     )
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument(
@@ -95,6 +113,7 @@ def _run(v: RecipeVariants, args: argparse.Namespace, parser: argparse.ArgumentP
         [float(m) for m in args.macs.split(",") if m],
         not args.no_distill,
         [float(m) for m in args.peer.split(",") if m],
+        [_changed_finetune(v.steps["finetune"], change, parser) for change in args.finetunes],
     )
     chosen_on = v.score(variants, args.choose_on, args.threads)
     results, timed = v.measure(variants, args.iterations, args.threads)
@@ -118,11 +137,15 @@ def _build(
     macs: list[float],
     distill_rows: bool = True,
     peer: list[float] | None = None,
+    finetunes: list[tuple[str, FinetuneConfig]] | None = None,
 ) -> tuple[dict[str, Path], dict[str, dict[str, Any]]]:
-    """The unpruned export and each ratio (or searched MAC share) × importance (× with and
-    without the least-squares refit, with ``--reconstruct``), and plain Torch-Pruning at each
-    ``peer`` MAC share, un-tuned and distilled."""
+    """The unpruned export and each ratio (or searched MAC share) × importance (with the refit as
+    the recipe has it, or both with and without it with ``--reconstruct``), and plain Torch-Pruning at each
+    ``peer`` MAC share, un-tuned and distilled by each of ``finetunes`` (default: the recipe's)."""
     peer = peer or []
+    finetune = v.steps["finetune"]
+    assert isinstance(finetune, FinetuneConfig)
+    finetunes = finetunes or [("recipe", finetune)]
     unpruned = v.fork(v.base, model=v.base.reference)
     STEPS["remove"].apply(v.steps["remove"], unpruned)
     variants: dict[str, Path] = {"unpruned": v.export_fp32(unpruned, "unpruned")}
@@ -139,21 +162,28 @@ def _build(
     ]
 
     def add(ctx: StepContext, label: str, importance: str, refit: bool) -> None:
-        """The pruned ``ctx`` as it is, and distilled by the recipe's own fine-tune."""
-        for distill in (False, True) if distill_rows else (False,):
-            name = f"{label} {importance}{' recon' if refit else ''}{' distill' if distill else ''}"
-            if distill:
-                tuned = STEPS["finetune"].apply(v.steps["finetune"], ctx).checks
-                rows[name] = {"minutes": tuned["wall_seconds"] / 60}
-            else:
-                rows[name] = {}
-            rows[name] |= {"ratio": label, "importance": importance}
-            rows[name] |= {"distill": distill, "reconstruct": refit}
-            variants[name] = v.export_fp32(ctx, name.replace(" ", "_"))
+        """The pruned ``ctx`` as it is, and a fork of it distilled by each fine-tune."""
+        pruned = f"{label} {importance}{' recon' if refit else ''}"
+        rows[pruned] = {"ratio": label, "importance": importance, "reconstruct": refit}
+        rows[pruned]["distill"] = "no"
+        variants[pruned] = v.export_fp32(ctx, pruned.replace(" ", "_"))
+        for tune_label, config in finetunes if distill_rows else ():
+            name = f"{pruned} distill" + ("" if tune_label == "recipe" else f" {tune_label}")
+            tuned = v.fork(ctx)
+            checks = STEPS["finetune"].apply(config, tuned).checks
+            kl, kept = {r["epoch"]: r["kl"] for r in checks["val"]}, checks["kept_epoch"]
+            rows[name] = rows[pruned] | {
+                "distill": tune_label,
+                "steps": checks["steps"],
+                "kl": f"{kl[0]:.4g} → {kl[kept]:.4g} ({kept})" if kept in kl else "–",
+                "minutes": checks["wall_seconds"] / 60,
+            }
+            variants[name] = v.export_fp32(tuned, name.replace(" ", "_"))
 
     for label, amount in choices:
         for importance in importances:
-            for refit in (False, True) if reconstruct else (False,):
+            # both with --reconstruct, else as the recipe's prune step has it
+            for refit in (False, True) if reconstruct else (prune.reconstruct is not None,):
                 ctx = v.fork(unpruned)
                 update = amount | {"importance": importance}
                 config = prune.model_copy(
@@ -166,6 +196,30 @@ def _build(
         ctx.model, ratio = _plain_torch_pruning(ctx.model, share, ctx.input_size)
         add(ctx, f"torch-pruning {ratio:.3f}", "group_norm", False)
     return variants, rows
+
+
+def _changed_finetune(
+    recipe: Any, change: dict[str, Any], parser: argparse.ArgumentParser
+) -> tuple[str, FinetuneConfig]:
+    """``--finetunes``: one change merged into the recipe's finetune config, and its row label.
+
+    A change that gives a length (epochs, steps or cpu_minutes) replaces the recipe's, so the
+    trials compare rates or losses at equal steps.
+    """
+    assert isinstance(recipe, FinetuneConfig)
+    base = recipe.model_dump()
+    if LENGTHS & change.keys():
+        base |= dict.fromkeys(LENGTHS)
+    merged = base | {
+        k: (base[k] or {}) | v if k in ("frames", "val") and isinstance(v, dict) else v
+        for k, v in change.items()
+    }
+    try:
+        config = FinetuneConfig.model_validate(merged)
+    except ValidationError as e:
+        parser.error(f"--finetunes {json.dumps(change)}: {e}")
+    label = ", ".join(f"{k} {json.dumps(v)}" for k, v in change.items()) or "recipe"
+    return label, config
 
 
 def _plain_torch_pruning(
@@ -215,22 +269,23 @@ def _print_table(
     ref, ref_chosen = results["reference"].overall, chosen_on["reference"].overall
     full_macs = conv_macs(variants["unpruned"])
     print(
-        "| ratio | importance | refit | distill | conv GMAC | MACs % | choose on: agreement % "
+        "| ratio | importance | refit | fine-tune | steps | val KL → kept (epoch) | conv GMAC | MACs % | choose on: agreement % "
         "| choose on: headline drop pp | mIoU % | drop pp | headline drop pp | worst condition pp "
         "| pixel agreement % | mean ms | speedup vs PyTorch | fine-tune min |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     points = []
     for name, path in variants.items():
         s, row, macs = results[name].overall, rows[name], conv_macs(path)
         c = chosen_on[name]
         ms = timed[name]["mean_ms"]
         condition, condition_drop = worst_condition(results["reference"], results[name])
-        distilled = {True: "yes", False: "no"}.get(row["distill"], "–")
+        distilled = row["distill"]
         refit = {True: "yes", False: "no"}.get(row.get("reconstruct", "–"), "–")
         minutes = f"{row['minutes']:.1f}" if "minutes" in row else "–"
         print(
-            f"| {row['ratio']} | {row['importance']} | {refit} | {distilled} | {macs / 1e9:.2f} | "
+            f"| {row['ratio']} | {row['importance']} | {refit} | {distilled} | "
+            f"{row.get('steps', '–')} | {row.get('kl', '–')} | {macs / 1e9:.2f} | "
             f"{100 * macs / full_macs:.1f} | {100 * (c.agreement or 0):.2f} | "
             f"{miou_drop_pp(ref_chosen.miou_headline, c.overall.miou_headline) or 0:.2f} | "
             f"{100 * (s.miou or 0):.2f} | "

@@ -52,8 +52,7 @@ def main() -> None:
     parser.add_argument("--worker", choices=["default", "mapped"], help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
-        samples = worker(args.checkpoint, args.runs, args.worker == "mapped", args.threads)
-        print(json.dumps(samples))
+        print(json.dumps(worker(args.checkpoint, args.runs, args.worker == "mapped", args.threads)))
         return
     from cmsnet_export.bench import stats
 

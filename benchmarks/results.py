@@ -357,7 +357,11 @@ def render(kind: str, entries: Sequence[Entry], where: Path) -> str:
     columns = COLUMNS[kind]
     accuracy_link = os.path.relpath(ACCURACY, where.parent)
     rows = [[cell(e) for _, cell in columns] for e in entries]
-    levels = {e.row.get("interval_confidence") for e in entries} - {None}
+    levels = {
+        float(e.row["interval_confidence"])
+        for e in entries
+        if e.row.get("interval_confidence") is not None
+    }
     level = f"{100 * levels.pop():g} % " if len(levels) == 1 else ""
     notes = [
         f"Made by `python benchmarks/results.py` from `{REPORTS}/*.report.json` (do not edit by "
@@ -390,9 +394,11 @@ def regenerate(root: Path, entries: Sequence[Entry]) -> dict[Path, str]:
                 "'<!-- results:end -->'",
                 path,
             )
-        out[path] = MARKED.sub(
-            lambda m, rel=rel: m["begin"] + render(m["kind"], entries, rel) + m["end"], text
-        )
+
+        def table(m: re.Match[str], rel: Path = rel) -> str:
+            return str(m["begin"] + render(m["kind"], entries, rel) + m["end"])
+
+        out[path] = MARKED.sub(table, text)
     return out
 
 
@@ -400,11 +406,11 @@ def trimmed(report: dict[str, Any]) -> dict[str, Any]:
     """A copy of ``report`` without :data:`DROPPED`'s fields."""
     copy = json.loads(json.dumps(report))
     for path in DROPPED:
-        _drop(copy, path)
+        _remove_path(copy, path)
     return copy
 
 
-def _drop(node: Any, path: Sequence[str]) -> None:
+def _remove_path(node: Any, path: Sequence[str]) -> None:
     if not isinstance(node, dict):
         return
     head, *rest = path
@@ -412,7 +418,7 @@ def _drop(node: Any, path: Sequence[str]) -> None:
         node.pop(head, None)
         return
     for key in list(node) if head == "*" else [head]:
-        _drop(node.get(key), rest)
+        _remove_path(node.get(key), rest)
 
 
 def update(root: Path, artifacts: Path) -> list[str]:

@@ -261,6 +261,8 @@ def test_pruning_benchmark_runs_at_tiny_size(
             "--reconstruct",
             "--peer",
             "0.6",
+            "--finetunes",
+            json.dumps([{}, {"lr": 0.003, "steps": 3}]),
         ],
         capture_output=True,
         text=True,
@@ -271,28 +273,32 @@ def test_pruning_benchmark_runs_at_tiny_size(
         timeout=300,
     )
     rows = [ln for ln in done.stdout.splitlines() if ln.startswith("| 0")]
-    assert [r.split(" | ")[:4] for r in rows] == [
-        ["| 0", "–", "–", "–"],
+    tunes = ("no", "recipe", "lr 0.003, steps 3")
+    assert [r.split(" | ")[:5] for r in rows] == [
+        ["| 0", "–", "–", "–", "–"],
         *(
-            [f"| {ratio}", "l1", refit, distill]
+            [f"| {ratio}", "l1", refit, tune, steps]
             for ratio in ("0.3", "0.5")
             for refit in ("no", "yes")
-            for distill in ("no", "yes")
+            for tune, steps in zip(tunes, ("–", "2", "3"), strict=True)
         ),
     ]
-    shares = [float(r.split(" | ")[5]) for r in rows]  # conv MACs % of the unpruned export
+    # every fine-tune of one pruned network starts from its weights, not from the one before it
+    starts = [r.split(" | ")[5].split(" → ")[0] for r in rows[1:]]
+    assert all(starts[i + 1] == starts[i + 2] != "–" for i in range(0, len(starts), 3)), starts
+    shares = [float(r.split(" | ")[7]) for r in rows]  # conv MACs % of the unpruned export
     # the columns to choose by come from the val split, the others from the eval split
     val_frames = len(scan_kamino(tiny_data).split("val"))
     assert f"choose on the {val_frames} frames of split val, read the" in done.stdout
     assert "of split test;" in done.stdout
-    chosen = [float(r.split(" | ")[6]) for r in rows]  # val pixel agreement with the unpruned
+    chosen = [float(r.split(" | ")[8]) for r in rows]  # val pixel agreement with the unpruned
     assert chosen[0] == 100.0 and all(0 < a <= 100 for a in chosen)
-    assert shares[0] == 100.0 and len(set(shares[1:5])) == 1 and len(set(shares[5:])) == 1
-    assert 100 > shares[1] > shares[5] > 0  # the refit changes weights, never widths
+    assert shares[0] == 100.0 and len(set(shares[1:7])) == 1 and len(set(shares[7:])) == 1
+    assert 100 > shares[1] > shares[7] > 0  # the refit changes weights, never widths
     # the peer, plain Torch-Pruning at 60 % of the MACs, as it is and with the same fine-tune
     peer = [ln.split(" | ") for ln in done.stdout.splitlines() if ln.startswith("| torch-")]
-    assert [r[1:4] for r in peer] == [["group_norm", "no", "no"], ["group_norm", "no", "yes"]]
-    assert peer[0][4] == peer[1][4] and 55 < float(peer[0][5]) <= 60.0
+    assert [r[1:4] for r in peer] == [["group_norm", "no", tune] for tune in tunes]
+    assert peer[0][6] == peer[1][6] == peer[2][6] and 55 < float(peer[0][7]) <= 60.0
     assert plot.stat().st_size > 1000
 
 
