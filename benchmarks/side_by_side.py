@@ -9,6 +9,11 @@ artefact runs in the same loop, alternating in short blocks (the reports' own ha
 :func:`~cmsnet_export.latency.time_interleaved`), so the ratio to the first artefact is measured,
 with its interval. The frame is a generated scene at the first artefact's input size, each
 artefact fed as its metadata says. Prints a Markdown table per runtime; ``--json`` keeps it.
+
+``--profile N`` adds where each file's time goes in ONNX Runtime: N more runs of each under its
+profiler, interleaved like the timing, each kernel's time summed by op type in a run (of the
+graph ONNX Runtime optimised: QLinearConv, ReorderOutput, the head's Resize and ArgMax), the
+median over the runs in ms and as a share of their sum. What pruning cannot shrink shows there beside what it did.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from cmsnet_export.bench import cpu_isa, cpu_name
+from cmsnet_export.bench import cpu_isa, cpu_name, kernel_profiles
 from cmsnet_export.data.kamino import load_frames, scan_kamino
 from cmsnet_export.data.synth import generate
 from cmsnet_export.latency import time_interleaved
@@ -39,6 +44,13 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--runtimes", default="onnxruntime", help="onnxruntime,openvino")
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument(
+        "--profile",
+        type=int,
+        default=0,
+        metavar="N",
+        help="N profiled ONNX Runtime runs of each: kernel time by op type (0: none)",
+    )
     args = parser.parse_args()
     if len(args.artefacts) < 2:
         parser.error("give at least two artefacts")
@@ -77,6 +89,14 @@ def main() -> None:
         }
         out[runtime] = rows
         _print(runtime, names, rows)
+    if args.profile:
+        models = {}
+        for n, path in zip(names, args.artefacts, strict=True):
+            ort = OrtPredictor(path, threads=args.threads)
+            models[n] = (path, {ort.input_name: ort.prepare(frame)})
+        profiles = kernel_profiles(models, args.threads, args.profile, warmup_s=1.0)
+        out["profile"] = {n: _by_op(runs) for n, runs in profiles.items()}
+        _print_profile(names, out["profile"])
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))
 
@@ -121,6 +141,35 @@ def _print(runtime: str, names: list[str], rows: dict[str, dict[str, Any]]) -> N
         iv = r["interval"]
         bracket = f" [{iv[0]:.2f}, {iv[1]:.2f}]" if iv else ""
         print(f"| {n} | {r['p50_ms']:.1f} | {r['std_pct']:.0f} | ×{r['vs_first']:.2f}{bracket} |")
+
+
+def _by_op(runs: list[list[tuple[str, float]]]) -> dict[str, float]:
+    """Each op type's median over the runs of its summed kernel time in a run (ms), largest
+    first: a run the machine slowed moves a median less than a mean."""
+    per_run: dict[str, list[float]] = {}
+    for i, run in enumerate(runs):
+        for op, ms in run:
+            times = per_run.setdefault(op, [0.0] * len(runs))
+            times[i] += ms
+    medians = {op: float(np.median(times)) for op, times in per_run.items()}
+    return dict(sorted(medians.items(), key=lambda kv: -kv[1]))
+
+
+def _print_profile(names: list[str], profile: dict[str, dict[str, float]]) -> None:
+    ops = list(dict.fromkeys(op for n in names for op in profile[n]))
+    print("\nONNX Runtime kernel time by op type, median ms per run (share of the column's sum)\n")
+    print("| op type | " + " | ".join(names) + " |")
+    print("|---|" + "---|" * len(names))
+    sums = {n: sum(profile[n].values()) for n in names}
+    for op in ops:
+        cells = [
+            f"{profile[n][op]:.2f} ({100 * profile[n][op] / sums[n]:.1f} %)"
+            if op in profile[n]
+            else "–"
+            for n in names
+        ]
+        print(f"| {op} | " + " | ".join(cells) + " |")
+    print("| sum | " + " | ".join(f"{sums[n]:.2f}" for n in names) + " |")
 
 
 if __name__ == "__main__":

@@ -236,6 +236,82 @@ def ort_session(
         raise CmsnetError(f"ONNX Runtime cannot load the model: {exc}", where) from None
 
 
+def kernel_profiles(
+    models: dict[str, tuple[str | Path | bytes, dict[str, Any]]],
+    threads: int,
+    runs: int,
+    warmup_s: float = 0.0,
+) -> dict[str, list[list[tuple[str, float]]]]:
+    """Each model's ``runs`` runs (a model: the file or bytes and its feeds) as ONNX Runtime's
+    profiler saw them: (op type, ms) of every kernel it ran, in its optimised graph (QLinearConv,
+    ReorderOutput: what the CPU really ran, which the ONNX file does not name).
+
+    The models run in turn in blocks of :data:`BLOCK` runs as :func:`time_blocks` times them
+    (the order reversed every other block), so the machine's drift reaches each alike; all are
+    warmed first for at least 3 runs each and ``warmup_s``
+    seconds, as a kernel timed from an idle core runs up to twice as slow as after a few hundred
+    ms of work (clocks, caches). Profiling slows every run a little: read shares and kernel
+    times from it, wall time from :func:`time_runs`.
+    """
+    ort = _onnxruntime()
+    with tempfile.TemporaryDirectory(prefix="cmsnet-profile-") as tmp:
+        sessions = {}
+        for i, (name, (model, feeds)) in enumerate(models.items()):
+            options = ort.SessionOptions()
+            options.intra_op_num_threads = threads
+            options.inter_op_num_threads = 1
+            options.log_severity_level = 3
+            options.enable_profiling = True
+            options.profile_file_prefix = os.path.join(tmp, f"profile{i}")
+            source = model if isinstance(model, bytes) else str(model)
+            session = ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
+            sessions[name] = (session, feeds)
+        timed: dict[str, list[bool]] = {name: [] for name in sessions}
+
+        def run(name: str, counted: bool) -> None:
+            session, feeds = sessions[name]
+            session.run(None, feeds)
+            timed[name].append(counted)
+
+        warm, start = 0, time.perf_counter()
+        while warm < 3 or time.perf_counter() - start < warmup_s:
+            for name in sessions:
+                run(name, False)
+            warm += 1
+        names, done = list(sessions), 0
+        while done < runs:
+            count = min(BLOCK, runs - done)
+            for name in names if (done // BLOCK) % 2 == 0 else names[::-1]:
+                if len(names) > 1:
+                    run(name, False)  # untimed, as in time_blocks: the last one's threads go quiet
+                for _ in range(count):
+                    run(name, True)
+            done += count
+        out = {}
+        for name, (session, _) in sessions.items():
+            with open(session.end_profiling()) as f:
+                out[name] = _runs_of(json.load(f), timed[name])
+    return out
+
+
+def _runs_of(events: list[dict[str, Any]], timed: list[bool]) -> list[list[tuple[str, float]]]:
+    """The timed runs of one profile (``timed``: one flag per run, in order): each run's
+    kernels (op type, ms), matched to their run by time stamp."""
+    windows = sorted((e["ts"], e["ts"] + e["dur"]) for e in events if e.get("name") == "model_run")
+    if len(windows) != len(timed):
+        raise RuntimeError(f"the profile holds {len(windows)} runs, {len(timed)} were made")
+    windows = [w for w, counted in zip(windows, timed, strict=True) if counted]
+    per_run: list[list[tuple[str, float]]] = [[] for _ in windows]
+    for e in events:
+        if e.get("cat") != "Node" or not e["name"].endswith("_kernel_time"):
+            continue
+        for i, (begin, end) in enumerate(windows):
+            if begin <= e["ts"] <= end:
+                per_run[i].append((e["args"]["op_name"], e["dur"] / 1000))
+                break
+    return per_run
+
+
 def ort_runtime(session: Any) -> str:
     """How reports name an ONNX Runtime session: its version and the providers it really uses."""
     return f"onnxruntime {_onnxruntime().__version__} " + ",".join(session.get_providers())

@@ -14,18 +14,14 @@ layers) does not change when channels are pruned.
 
 from __future__ import annotations
 
-import json
-import os
 import statistics
-import tempfile
-import time
 from dataclasses import dataclass
 
 import numpy as np
 import onnx
-import onnxruntime as ort
 from onnx import TensorProto, helper, numpy_helper
 
+from .bench import kernel_profiles
 from .models.counting import LayerCount
 
 
@@ -122,38 +118,15 @@ class ConvTimer:
         return sum(self(ConvShape.of(row)) for row in rows)
 
     def _measure(self, shape: ConvShape) -> float:
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = self.threads
-        options.log_severity_level = 3
-        with tempfile.TemporaryDirectory(prefix="cmsnet-convtime-") as tmp:
-            options.enable_profiling = True
-            options.profile_file_prefix = os.path.join(tmp, "profile")
-            session = ort.InferenceSession(
-                _qdq_conv(shape).SerializeToString(), options, providers=["CPUExecutionProvider"]
-            )
-            x = np.random.default_rng(1).integers(
-                0, 256, (1, shape.in_channels, shape.height, shape.width), dtype=np.uint8
-            )
-            # warm for a time, not a count: a kernel of 1 ms timed from an idle core runs up to
-            # twice as slow as the same kernel after a few hundred ms of work (clocks, caches)
-            warm, start = 0, time.perf_counter()
-            while warm < 3 or time.perf_counter() - start < self.warmup_s:
-                session.run(None, {"x": x})
-                warm += 1
-            for _ in range(self.runs):
-                session.run(None, {"x": x})
-            with open(session.end_profiling()) as f:
-                events = json.load(f)
-        per_run = [
-            e["dur"] / 1000
-            for e in events
-            if e.get("cat") == "Node"
-            and e["name"].endswith("_kernel_time")
-            and e.get("args", {}).get("op_name") == "QLinearConv"
-        ]
-        if len(per_run) != warm + self.runs:
+        x = np.random.default_rng(1).integers(
+            0, 256, (1, shape.in_channels, shape.height, shape.width), dtype=np.uint8
+        )
+        model = (_qdq_conv(shape).SerializeToString(), {"x": x})
+        runs = kernel_profiles({"conv": model}, self.threads, self.runs, self.warmup_s)["conv"]
+        per_run = [[ms for op, ms in run if op == "QLinearConv"] for run in runs]
+        if len(runs) != self.runs or any(len(ms) != 1 for ms in per_run):
             raise RuntimeError(
                 f"conv timing: expected one QLinearConv per run in ONNX Runtime's profile, found "
-                f"{len(per_run)} over {warm + self.runs} runs for {shape}"
+                f"{[len(ms) for ms in per_run]} in {len(runs)} of {self.runs} runs for {shape}"
             )
-        return statistics.median(per_run[warm:])
+        return statistics.median(ms[0] for ms in per_run)

@@ -9,12 +9,16 @@ import subprocess
 import sys
 from pathlib import Path
 
+import onnx
 import pytest
 from conftest import TINY_INPUT, write_recipe
 
 from cmsnet_export.cli import main
 
 REPO = Path(__file__).parents[1]
+#: kernels ONNX Runtime's CPU optimiser puts in place of an FP32 graph's nodes (NCHWc layout;
+#: at the tiny size one Resize is profiled as "Upsample", the class that implements it)
+ORT_FUSED = {"FusedConv", "ReorderInput", "ReorderOutput", "FusedGemm", "Upsample"}
 EXACT = "  - remove: {softmax: argmax, dropout: true}\n  - fuse_bn: {}\n  - export: {opset: 17}\n"
 
 
@@ -75,7 +79,7 @@ def test_side_by_side_times_artefacts_in_one_loop(
     out = tmp_path / "side.json"
     done = _script(
         "side_by_side.py", str(first), str(twin), "--iterations", "60", "--threads", "1",
-        "--json", str(out),
+        "--json", str(out), "--profile", "7",
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     timed = json.loads(out.read_text())["onnxruntime"]
@@ -89,6 +93,14 @@ def test_side_by_side_times_artefacts_in_one_loop(
     row = f"| ×{ratio['vs_first']:.2f} [{low:.2f}, {high:.2f}] |"
     (twin_row,) = [ln for ln in done.stdout.splitlines() if ln.startswith("| twin/model.onnx |")]
     assert twin_row.endswith(row)
+    # where the time goes: by the op types ONNX Runtime ran, which for an FP32 file are its own
+    # graph's (the same file twice: the same ops); the head's resize and argmax among them
+    profile = json.loads(out.read_text())["profile"]
+    graph_ops = {n.op_type for n in onnx.load(str(first)).graph.node}
+    for name in ("fp32/model.onnx", "twin/model.onnx"):
+        assert {"Conv", "Resize", "ArgMax"} <= set(profile[name]) <= graph_ops | ORT_FUSED
+        assert all(ms > 0 for ms in profile[name].values())
+    assert set(profile["fp32/model.onnx"]) == set(profile["twin/model.onnx"])
     missing = _script("side_by_side.py", str(first), str(tmp_path / "nope.onnx"))
     assert missing.returncode == 2 and "no such file" in missing.stderr
     assert "Traceback" not in missing.stderr
