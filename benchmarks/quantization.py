@@ -43,7 +43,7 @@ import onnx
 from cmsnet_export.bench import cpu_isa, cpu_name
 from cmsnet_export.describe import conv_precisions
 from cmsnet_export.errors import RecipeError
-from cmsnet_export.latency import time_interleaved
+from cmsnet_export.latency import time_predictors
 from cmsnet_export.log_setup import quiet_onnxruntime
 from cmsnet_export.metrics import miou_drop_pp
 from cmsnet_export.quantization import FrameReader, select_calibration_frames
@@ -253,14 +253,7 @@ def _run(v: RecipeVariants, args: argparse.Namespace) -> None:
         predictors = {"fp32": make(fp32, args.threads)} | {
             k: make(built[k], args.threads) for k in rows_ok
         }
-        timed = time_interleaved(
-            {k: (p.raw, p.runtime) for k, p in predictors.items()},
-            {k: p.prepare(frame) for k, p in predictors.items()},
-            batch=1,
-            iterations=args.iterations,
-            warmup=3,
-            threads=args.threads,
-        )
+        timed = time_predictors(predictors, frame, args.iterations, 3, args.threads)
         for key in rows_ok:
             rows[key][runtime] = timed.stats[key]["p50_ms"]
         rows.setdefault("fp32", {"label": "FP32 (the export)"})[runtime] = timed.stats["fp32"][

@@ -29,7 +29,7 @@ import numpy as np
 from cmsnet_export.bench import cpu_isa, cpu_name, kernel_profiles
 from cmsnet_export.data.kamino import load_frames, scan_kamino
 from cmsnet_export.data.synth import generate
-from cmsnet_export.latency import time_interleaved
+from cmsnet_export.latency import time_predictors
 from cmsnet_export.log_setup import quiet_onnxruntime
 from cmsnet_export.runtimes import OpenVinoPredictor, OrtPredictor
 
@@ -74,14 +74,7 @@ def main() -> None:
             n: _predictor(runtime, p, args.threads)
             for n, p in zip(names, args.artefacts, strict=True)
         }
-        timed = time_interleaved(
-            {n: (p.raw, p.runtime) for n, p in predictors.items()},
-            {n: p.prepare(frame) for n, p in predictors.items()},
-            batch=1,
-            iterations=args.iterations,
-            warmup=args.warmup,
-            threads=args.threads,
-        )
+        timed = time_predictors(predictors, frame, args.iterations, args.warmup, args.threads)
         rows = {
             n: {"p50_ms": timed.stats[n]["p50_ms"], "std_pct": timed.stats[n]["std_pct"]}
             | _ratio(timed.speedups.get(n))

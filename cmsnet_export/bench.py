@@ -27,7 +27,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Literal
@@ -237,7 +237,7 @@ def ort_session(
 
 
 def kernel_profiles(
-    models: dict[str, tuple[str | Path | bytes, dict[str, Any]]],
+    models: Mapping[str, tuple[str | Path | bytes, Mapping[str, Any]]],
     threads: int,
     runs: int,
     warmup_s: float = 0.0,

@@ -22,7 +22,7 @@ from .bench import sha256
 from .data.kamino import Frame, load_frames, spread
 from .data.sample import resolve_data
 from .errors import CmsnetError
-from .latency import time_interleaved
+from .latency import time_predictors
 from .runtimes import OpenVinoPredictor, OrtPredictor, to_labels
 from .scoring import Evaluation, evaluate
 
@@ -257,11 +257,4 @@ def _latency(
     threads: int,
 ) -> dict[str, dict[str, Any]]:
     """Every runtime timed on the same frame, interleaved (batch 1, one warm-up run)."""
-    return time_interleaved(
-        {n: (p.raw, p.runtime) for n, p in predictors.items()},
-        {n: p.prepare(frame) for n, p in predictors.items()},
-        batch=1,
-        iterations=iterations,
-        warmup=1,
-        threads=threads,
-    ).stats
+    return time_predictors(predictors, frame, iterations, warmup=1, threads=threads).stats

@@ -89,3 +89,18 @@ def time_interleaved(
 
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def time_predictors(
+    predictors: Mapping[str, Any], frame: np.ndarray, iterations: int, warmup: int, threads: int
+) -> Interleaved:
+    """:func:`time_interleaved` for predictors (``raw``, ``runtime``, ``prepare``: the
+    :mod:`~cmsnet_export.runtimes` ones) on one batch of frames, each fed in its own layout."""
+    return time_interleaved(
+        {n: (p.raw, p.runtime) for n, p in predictors.items()},
+        {n: p.prepare(frame) for n, p in predictors.items()},
+        batch=len(frame),
+        iterations=iterations,
+        warmup=warmup,
+        threads=threads,
+    )

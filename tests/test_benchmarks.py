@@ -11,9 +11,10 @@ from pathlib import Path
 
 import onnx
 import pytest
-from conftest import TINY_INPUT, write_recipe
+from conftest import TINY_INPUT, shipped_cm3_at, write_recipe
 
 from cmsnet_export.cli import main
+from cmsnet_export.data import load_frames, normalise_batch, scan_kamino
 
 REPO = Path(__file__).parents[1]
 #: kernels ONNX Runtime's CPU optimiser puts in place of an FP32 graph's nodes (NCHWc layout;
@@ -104,6 +105,38 @@ def test_side_by_side_times_artefacts_in_one_loop(
     missing = _script("side_by_side.py", str(first), str(tmp_path / "nope.onnx"))
     assert missing.returncode == 2 and "no such file" in missing.stderr
     assert "Traceback" not in missing.stderr
+
+
+def test_the_channels_last_head_gives_the_files_labels(tiny_data: Path, tmp_path: Path) -> None:
+    import numpy as np
+    import onnxruntime as ort
+
+    # the trained CM3 at the tiny frames' own size (at 65×97 it calls every pixel background):
+    # its labels vary over a frame, so equal ones mean something
+    _, first = _fp32_run(shipped_cm3_at((121, 193), tmp_path), tiny_data, tmp_path)
+    copy, out = tmp_path / "nhwc.onnx", tmp_path / "head.json"
+    done = _script(
+        "head_layout.py", str(first), "--frames", "2", "--iterations", "10", "--threads", "1",
+        "--out", str(copy), "--json", str(out),
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert json.loads(out.read_text())["labels"]["identical"] == 1.0
+    # the copy, read here: the classes reduced last, after a transpose, and the same labels as
+    # the file's on inputs of its own (a head that resized the wrong axes could not give them)
+    graph = onnx.load(str(copy)).graph
+    argmax = [n for n in graph.node if n.op_type == "ArgMax"]
+    axis = {a.name: onnx.helper.get_attribute_value(a) for a in argmax[0].attribute}["axis"]
+    assert len(argmax) == 1 and axis == 3
+    assert any(n.op_type == "Transpose" for n in graph.node)
+    sessions = [
+        ort.InferenceSession(str(f), providers=["CPUExecutionProvider"]) for f in (first, copy)
+    ]
+    feed = sessions[0].get_inputs()[0]
+    _, images, _ = load_frames(scan_kamino(tiny_data).frames[-3:], tuple(feed.shape[2:]))
+    x = normalise_batch(images)[:1]  # a frame the script did not see (it makes its own)
+    labels = [s.run(None, {feed.name: x})[0] for s in sessions]
+    assert labels[0].shape == labels[1].shape and (labels[0] == labels[1]).mean() > 0.999
+    assert len(np.unique(labels[0])) > 1  # not a constant image, which any head would match
 
 
 def test_agreement_scores_finished_files_against_the_recipe_reference(

@@ -40,7 +40,7 @@ from ..data.kamino import Frame
 from ..deploy.targets import explicit_int8_build
 from ..describe import conv_precisions
 from ..errors import RecipeError
-from ..latency import time_interleaved
+from ..latency import time_predictors
 from ..quantization.adaround import adaround
 from ..quantization.bias_correction import measure_bias_corrections
 from ..quantization.budget import fit_frames, keep_nodes_in_float, score_on_eval
@@ -463,14 +463,7 @@ def _island_cost(
     }
     ctx.log(f"quantize: pricing {len(kept)} node(s) kept in float against the graph fully int8")
     frame = graph.reader.images[:1]
-    timed = time_interleaved(
-        {name: (p.raw, p.runtime) for name, p in predictors.items()},
-        {name: p.prepare(frame) for name, p in predictors.items()},
-        batch=1,
-        iterations=ISLAND_TIMING_RUNS,
-        warmup=3,
-        threads=ctx.threads,
-    )
+    timed = time_predictors(predictors, frame, ISLAND_TIMING_RUNS, warmup=3, threads=ctx.threads)
     artefact_ms = timed.stats["artifact"]["p50_ms"]
     full_ms = timed.stats["fully int8"]["p50_ms"]
     return {
