@@ -39,7 +39,7 @@ from cmsnet_export.steps import STEPS
 from cmsnet_export.steps.base import StepContext
 from cmsnet_export.steps.finetune import FinetuneConfig
 from cmsnet_export.steps.prune import PruneConfig
-from cmsnet_export.variants import RecipeVariants
+from cmsnet_export.variants import RecipeVariants, completed_change
 
 #: the finetune fields that set how long it trains: a change giving one replaces the recipe's
 LENGTHS = {"epochs", "steps", "cpu_minutes"}
@@ -210,10 +210,7 @@ def _changed_finetune(
     base = recipe.model_dump()
     if LENGTHS & change.keys():
         base |= dict.fromkeys(LENGTHS)
-    merged = base | {
-        k: (base[k] or {}) | v if k in ("frames", "val") and isinstance(v, dict) else v
-        for k, v in change.items()
-    }
+    merged = base | completed_change(recipe, change, ("frames", "val"))
     try:
         config = FinetuneConfig.model_validate(merged)
     except ValidationError as e:

@@ -52,7 +52,7 @@ from cmsnet_export.quantization.exactness import check_int8_exactness
 from cmsnet_export.runtimes import OpenVinoPredictor, OrtPredictor
 from cmsnet_export.scoring import Evaluation, evaluate, worst_condition
 from cmsnet_export.steps import STEPS
-from cmsnet_export.variants import RecipeVariants
+from cmsnet_export.variants import RecipeVariants, completed_change
 
 PERCENTILE = {"method": "percentile", "percentile": 99.99}
 #: What the budget kept in float when issue 23 was filed: the stem, blocks 0–13's expansion and
@@ -177,13 +177,9 @@ def _variants(recipe: QuantizeConfig, qat_epochs: int) -> dict[str, dict[str, An
 def _custom(recipe: QuantizeConfig, changes: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """``--variants``: each change merged into the recipe's quantize config one level deep
     (``calibration`` and ``accuracy`` keep the recipe's other fields); no budget unless set."""
-    base = recipe.model_dump()
     out = {}
     for key, change in changes.items():
-        merged = {"accuracy": None} | {
-            k: (base[k] or {}) | v if k in ("calibration", "accuracy") else v
-            for k, v in change.items()
-        }
+        merged = {"accuracy": None} | completed_change(recipe, change, ("calibration", "accuracy"))
         out[key] = {"label": key, "change": merged}
     return out
 

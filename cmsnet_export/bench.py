@@ -210,6 +210,7 @@ def ort_session(
     threads: int,
     providers: Sequence[str] | None = None,
     optimization: Literal["all", "disabled"] = "all",
+    profile_prefix: str | None = None,
 ) -> Any:
     """The one place an ONNX Runtime session is set up (bench and every predictor).
 
@@ -217,7 +218,8 @@ def ort_session(
     predictors on it. ``threads`` intra-op threads and one inter-op thread: the graphs run one
     node at a time, and a second pool would only compete for the same cores. ``model`` is a file
     or a serialised graph, and ``optimization="disabled"`` serves a caller that reads
-    intermediate tensors, which fusion would remove (bias correction's tapped graph). Log
+    intermediate tensors, which fusion would remove (bias correction's tapped graph). With a
+    ``profile_prefix`` the session's profiler writes there (:func:`kernel_profiles`). Log
     severity is the process's (the CLI lowers it once), not a session's.
     """
     ort = _onnxruntime()
@@ -227,6 +229,9 @@ def ort_session(
     options.graph_optimization_level = getattr(
         ort.GraphOptimizationLevel, ORT_OPTIMIZATION[optimization]
     )
+    if profile_prefix is not None:
+        options.enable_profiling = True
+        options.profile_file_prefix = profile_prefix
     chosen = ort_providers(providers)
     source = model if isinstance(model, bytes) else str(model)
     try:
@@ -253,19 +258,14 @@ def kernel_profiles(
     ms of work (clocks, caches). Profiling slows every run a little: read shares and kernel
     times from it, wall time from :func:`time_runs`.
     """
-    ort = _onnxruntime()
     with tempfile.TemporaryDirectory(prefix="cmsnet-profile-") as tmp:
-        sessions = {}
-        for i, (name, (model, feeds)) in enumerate(models.items()):
-            options = ort.SessionOptions()
-            options.intra_op_num_threads = threads
-            options.inter_op_num_threads = 1
-            options.log_severity_level = 3
-            options.enable_profiling = True
-            options.profile_file_prefix = os.path.join(tmp, f"profile{i}")
-            source = model if isinstance(model, bytes) else str(model)
-            session = ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
-            sessions[name] = (session, feeds)
+        sessions = {
+            name: (
+                ort_session(model, threads, profile_prefix=os.path.join(tmp, f"profile{i}")),
+                feeds,
+            )
+            for i, (name, (model, feeds)) in enumerate(models.items())
+        }
         timed: dict[str, list[bool]] = {name: [] for name in sessions}
 
         def run(name: str, counted: bool) -> None:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import copy
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +29,19 @@ from .runtimes import OrtPredictor, TorchPredictor
 from .scoring import Evaluation, evaluate
 from .steps import STEPS, StepContext
 from .steps.base import StepConfig
+
+
+def completed_change(
+    config: StepConfig, change: Mapping[str, Any], nested: Collection[str]
+) -> dict[str, Any]:
+    """A benchmark row's ``change`` to a recipe step's ``config``, each mapping it gives for one
+    of the ``nested`` sub-configs completed from the config's own: a change to one calibration
+    or frames field keeps the recipe's other fields (one level deep)."""
+    own = config.model_dump()
+    return {
+        k: (own[k] or {}) | v if k in nested and isinstance(v, dict) else v
+        for k, v in change.items()
+    }
 
 
 @dataclass

@@ -135,7 +135,7 @@ def test_the_channels_last_head_gives_the_files_labels(tiny_data: Path, tmp_path
     _, images, _ = load_frames(scan_kamino(tiny_data).frames[-3:], tuple(feed.shape[2:]))
     x = normalise_batch(images)[:1]  # a frame the script did not see (it makes its own)
     labels = [s.run(None, {feed.name: x})[0] for s in sessions]
-    assert labels[0].shape == labels[1].shape and (labels[0] == labels[1]).mean() > 0.999
+    assert labels[0].shape == labels[1].shape and np.array_equal(labels[0], labels[1])
     assert len(np.unique(labels[0])) > 1  # not a constant image, which any head would match
 
 
