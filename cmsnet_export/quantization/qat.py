@@ -49,7 +49,11 @@ def quantization_aware_training(
     and learned ranges; returns the trained float graph (for later budget rounds) and the
     fine-tune's record for the report."""
     float_graph, student, teacher = replay(
-        quantizer.out, quantizer.float_input, quantizer.preset.weight_grid, ctx.input_size
+        quantizer.out,
+        quantizer.float_input,
+        quantizer.reference,
+        quantizer.preset.weight_grid,
+        ctx.input_size,
     )
     ctx.log(
         f"quantize: quantization-aware fine-tuning of {len(student.convs)} int8 conv(s) and "

@@ -13,7 +13,13 @@ of the int8 network: the preset's.
 - A quantized weight becomes its float value (a parameter, from the float graph) fake-quantized
   on the preset's :class:`~.weights.WeightGrid`, its scale recomputed from the weight as
   onnxruntime will when it re-quantizes the trained weights; a quantized bias is its float value
-  (its int32 rounding is far below one output step).
+  on its int32 grid. Both are rounded as onnxruntime's quantizer rounds them (a division, half
+  to even): a bias rounding moves an output by a fraction of a step, but at a boundary that flips
+  the value, and flips grow through the network (measured 2026-12-24, CM3 at 121×193, 7-bit
+  per-channel weights, bias correction, 6 frames: with the float bias and torch's
+  multiply-by-inverse weight rounding the replay's KL to the float graph was 22 % below the
+  file's evaluated op by op, rounded as here 2.5 % above it; what is left is float32 summation
+  order. ONNX Runtime's fused int8 kernels, on the same file, gave 11 % below op by op).
 - Float islands stay float; every other op runs as the ONNX operator defines it.
 
 The module runs at any input size (training uses crops): a ``Resize`` whose target size was a
@@ -40,6 +46,11 @@ from .weights import WeightGrid
 
 #: What ONNX's QuantizeLinear saturates to, per output type.
 _QUANT_RANGE = {np.dtype(np.uint8): (0, 255), np.dtype(np.int8): (-128, 127)}
+
+
+def _round(x: torch.Tensor) -> torch.Tensor:
+    """Round half to even, as onnxruntime's quantizer does, with a straight-through gradient."""
+    return x + (torch.round(x) - x).detach()
 
 
 @dataclass(frozen=True)
@@ -151,6 +162,12 @@ class QdqNetwork(nn.Module):
             if n.op == "Conv" and n.inputs[1] in self._weight_of
         }
         self.conv_nodes = {n.name: n for n in self.nodes if n.name in self.convs}
+        #: a conv with an int32 bias → the quantizer of its input, whose scale sets the bias's
+        self._bias_input: dict[str, str] = {
+            n.name: self._quantizer_of[producers[n.inputs[0]].inputs[0]]
+            for n in self.conv_nodes.values()
+            if len(n.inputs) > 2 and n.inputs[2] in self._bias_of
+        }
         for name, value in float_weights.items():
             if name in self._consts and name not in self._weight_axis:
                 self._consts[name] = value  # float islands read the float graph's weights
@@ -249,17 +266,24 @@ class QdqNetwork(nn.Module):
     # ---------------------------------------------------------------- parameters
 
     def fake_weight(self, name: str) -> torch.Tensor:
-        """The weight as the int8 graph holds it: on the grid, scale from the current values."""
-        w = self.weights[self._key(name)]
-        axis = self._weight_axis[name]
+        """The weight as the int8 graph holds it: on the grid, scale from the current values,
+        rounded as onnxruntime's quantizer rounds it (``w / scale``, half to even)."""
+        qmax = 64 if self.grid.reduce_range else 127
+        scale = self.weight_scale(name)
+        return torch.clamp(_round(self.weights[self._key(name)] / scale), -qmax, qmax) * scale
+
+    def weight_scale(self, name: str) -> torch.Tensor:
+        """The weight's scale (per tensor, or per channel shaped to broadcast), from its current
+        values and without a gradient, as onnxruntime computes it: max |w| / qmax."""
+        w = self.weights[self._key(name)].detach()
         qmax = 64 if self.grid.reduce_range else 127
         if not self.grid.per_channel:
-            scale = float((w.detach().abs().max() / qmax).clamp(min=1e-12))
-            return torch.fake_quantize_per_tensor_affine(w, scale, 0, -qmax, qmax)
+            return (w.abs().max() / qmax).clamp(min=1e-12)
+        axis = self._weight_axis[name]
         dims = [d for d in range(w.ndim) if d != axis]
-        scale_t = (w.detach().abs().amax(dim=dims) / qmax).clamp(min=1e-12)
-        zero = torch.zeros_like(scale_t, dtype=torch.int32)
-        return torch.fake_quantize_per_channel_affine(w, scale_t, zero, axis, -qmax, qmax)
+        shape = [1] * w.ndim
+        shape[axis] = w.shape[axis]
+        return (w.abs().amax(dim=dims) / qmax).clamp(min=1e-12).reshape(shape)
 
     def weight(self, name: str) -> nn.Parameter:
         return self.weights[self._key(name)]
@@ -366,6 +390,8 @@ class QdqNetwork(nn.Module):
         if op == "Identity":
             return [args[0]]
         if op == "Conv":
+            if node.name in self._bias_input:
+                args[2] = self._int32_bias(node.name, args[2])
             return [self._conv(args, a)]
         if op == "Relu":
             return [F.relu(args[0])]
@@ -409,6 +435,18 @@ class QdqNetwork(nn.Module):
             f"quantize: the QDQ graph has a {op} node ({node.name}) that the torch replay "
             "(AdaRound, QAT) does not know"
         )
+
+    def _int32_bias(self, node_name: str, bias: torch.Tensor) -> torch.Tensor:
+        """The bias as the int8 graph holds it: on the int32 grid of step input scale × weight
+        scale, as onnxruntime's quantizer rounds it (a float64 division, half to even). Its
+        rounding moves an output by a small fraction of a step, enough to flip values that
+        lie near a boundary: the float bias would replay another network."""
+        quantizer = self.quantizers[self._bias_input[node_name]]
+        assert isinstance(quantizer, ActivationQuantizer)
+        weight_scale = self.weight_scale(self.convs[node_name]).reshape(-1)
+        step = (quantizer.scale.detach().clamp(min=1e-8) * weight_scale).double()
+        rounded = (torch.round(bias.detach().double() / step) * step).float()
+        return bias + (rounded - bias).detach()
 
     @staticmethod
     def _slice(args: list[Any]) -> np.ndarray:
@@ -470,14 +508,20 @@ class QdqNetwork(nn.Module):
 
 
 def replay(
-    qdq_path: Any, float_path: Any, grid: WeightGrid, export_size: tuple[int, int]
+    qdq_path: Any,
+    float_path: Any,
+    reference: onnx.ModelProto,
+    grid: WeightGrid,
+    export_size: tuple[int, int],
 ) -> tuple[onnx.ModelProto, QdqNetwork, QdqNetwork]:
-    """The float graph a quantizer started from, its int8 graph replayed (the student, from the
-    float weights) and the float graph replayed (the teacher, frozen)."""
+    """The float graph a quantizer started from, its int8 graph replayed (the student, from that
+    float graph's weights: bias corrections included) and ``reference`` replayed (the teacher,
+    frozen): the float network before any correction, which the int8 one is fitted to."""
     float_graph = onnx.load(str(float_path))
     weights = {i.name: numpy_helper.to_array(i) for i in float_graph.graph.initializer}
     student = QdqNetwork(onnx.load(str(qdq_path)), weights, grid, export_size)
-    teacher = QdqNetwork(float_graph, weights, grid, export_size).eval()
+    own = {i.name: numpy_helper.to_array(i) for i in reference.graph.initializer}
+    teacher = QdqNetwork(reference, own, grid, export_size).eval()
     for parameter in teacher.parameters():
         parameter.requires_grad_(False)
     return float_graph, student, teacher

@@ -7,7 +7,7 @@ corrections to the nodes still quantized (a node kept in float has no rounding t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -36,6 +36,13 @@ class QdqQuantizer:
     config: QuantizeConfig
     tmp: Path
     out: Path
+    #: ``model`` as given, before bias corrections, AdaRound's rounding or QAT's training change
+    #: it: the float network those methods are fitted to reproduce (a teacher with the
+    #: corrected biases would make QAT match a network nobody exported)
+    reference: onnx.ModelProto = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.reference = self.model
 
     @property
     def ranges(self) -> Path:
