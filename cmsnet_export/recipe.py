@@ -173,6 +173,13 @@ def _check_order(steps: list[Step], path: Path) -> None:
             "already equals its teacher",
             path,
         )
+    laid_out = [i for i, s in enumerate(steps) if s.name == "head_layout"]
+    if laid_out and laid_out[0] != len(steps) - 1:
+        raise RecipeError(
+            f"steps.{laid_out[0]}: 'head_layout' rewrites the final graph's head and must be the "
+            "last step (quantize and fp16 work on the graph as exported)",
+            path,
+        )
     for i, step in enumerate(steps):
         level = STEPS[step.name].level
         if level == "torch" and i > at:

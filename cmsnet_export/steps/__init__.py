@@ -23,7 +23,7 @@ def _spec(level: Level, module: Any, config: type[StepConfig]) -> StepSpec:
 
 
 def _registry() -> dict[str, StepSpec]:
-    from . import fp16, quantize
+    from . import fp16, head_layout, quantize
 
     return {
         "remove": _spec("torch", remove, remove.RemoveConfig),
@@ -34,6 +34,7 @@ def _registry() -> dict[str, StepSpec]:
         "export": _spec("export", export, export.ExportConfig),
         "quantize": _spec("onnx", quantize, quantize.QuantizeConfig),
         "fp16": _spec("onnx", fp16, fp16.Fp16Config),
+        "head_layout": _spec("onnx", head_layout, head_layout.HeadLayoutConfig),
     }
 
 

@@ -60,12 +60,16 @@ class StepContext:
     resume_dir: Path | None = None
     #: the recipe's deployment target (``target:``), which sets the export's graph form
     target: Target | None = None
+    #: the labels head's layout (``head_layout`` makes it channels-last, as a recipe's last step)
+    head: Literal["nchw", "nhwc"] = "nchw"
 
     def fp32_graph(self, step: str) -> Path:
         """The FP32 ONNX graph a precision step (``fp16``, ``quantize``) starts from; a recipe
         that puts one before ``export`` or after the other gets the same words from both."""
         if self.onnx_path is None:
             raise RecipeError(f"{step} must come after export (there is no ONNX graph yet)")
+        if self.head != "nchw":
+            raise RecipeError(f"{step} must come before head_layout (a recipe's last step)")
         if self.precision != "fp32":
             raise RecipeError(
                 f"{step} needs an FP32 graph, but the current one is {self.precision}"
