@@ -78,7 +78,7 @@ def test_qat_lowers_the_kl_to_the_float_graph_on_held_out_frames(runs) -> None:
     assert len(qat["epoch_seconds"]) == 3 and qat["cpu_seconds"] > 0
     kept = next(row for row in history if row["epoch"] == qat["kept_epoch"])
     # fitted on train frames, measured on val frames the training never saw (measured on an
-    # AMD EPYC: KL 0.0033 → 0.0014 over 3 epochs for the onnxruntime preset)
+    # AMD EPYC Zen 5, 2026-12-24: KL 0.0022 → 0.0011, kept epoch 2, for the onnxruntime preset)
     assert kept["kl"] < 0.8 * history[0]["kl"], history
     assert qat["scales_learned"] > 50 and qat["max_scale_change"] > 0
 
@@ -176,8 +176,9 @@ def test_the_written_qat_artefact_holds_the_trained_weights(runs) -> None:
     """The int8 weights of the written file against the pre-QAT quantization of the float
     graph's weights, computed here (onnxruntime preset: 7-bit symmetric, per tensor here,
     scale max|w| / 64): training moved many of them, in nearly every conv, by one step at
-    most (Adam at lr 2e-5 for 27 steps moves a weight far less than a step). Measured: 1.7 %
-    of the weights in 51 of 53 convs; the file written from the pre-QAT weights moves none."""
+    most (Adam at lr 2e-5 for 27 steps moves a weight far less than a step). Measured
+    (2026-12-24): 2.0 % of the weights in 51 of 53 convs; the file written from the pre-QAT
+    weights moves none."""
     folder, _ = runs["qat"]
     fp32 = {
         i.name: numpy_helper.to_array(i)

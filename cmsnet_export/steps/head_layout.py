@@ -12,8 +12,8 @@ and ``argmax`` ×0.99, OpenVINO 2026 ran ``resize`` ×0.54 and ``argmax`` ×1.19
 takes ``argmax`` for an ``openvino`` target and ``resize`` otherwise, and the file is tuned for
 that runtime only. It is a recipe's last step (``quantize`` and ``fp16`` work on the graph as
 exported), refused for TensorRT targets (their engines lay out the head themselves; not
-measured), and it checks its file's labels against the file before it, pixel for pixel, on eval
-frames: any difference fails the recipe.
+measured), and it checks its file's labels against the file before it, pixel for pixel, in the
+target's runtime, on eval frames: any difference fails the recipe.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from onnx import helper, numpy_helper
 from pydantic import Field
 
 from ..errors import RecipeError
-from ..runtimes import OrtPredictor
+from ..runtimes import OpenVinoPredictor, OrtPredictor
 from .base import StepConfig, StepContext, StepResult
 
 #: NCHW → NHWC, and the same permutation of a 4-element sizes or scales vector
@@ -115,8 +115,9 @@ def apply(config: HeadLayoutConfig, ctx: StepContext) -> StepResult:
     path = source.with_name(f"{source.stem}.nhwc_head.onnx")
     onnx.save(rewritten, str(path))
     frames, images, _ = ctx.load(ctx.eval_frames[: config.check_frames])
-    before = OrtPredictor(source, threads=ctx.threads, name="nchw head")
-    after = OrtPredictor(path, threads=ctx.threads, name="nhwc head")
+    kind = OpenVinoPredictor if runtime == "openvino" else OrtPredictor  # checked where it runs
+    before = kind(source, threads=ctx.threads)
+    after = kind(path, threads=ctx.threads)
     differ = pixels = 0
     for i in range(len(images)):
         a, b = before(images[i : i + 1]), after(images[i : i + 1])
@@ -126,7 +127,7 @@ def apply(config: HeadLayoutConfig, ctx: StepContext) -> StepResult:
         path.unlink()
         raise RecipeError(
             f"head_layout: the channels-last head labels {differ} of {pixels} pixels "
-            f"differently on {len(images)} eval frame(s); the file is left as it was"
+            f"differently in {runtime} on {len(images)} eval frame(s); the recipe writes nothing"
         )
     path.replace(source)  # the artefact keeps its name (model.int8.onnx, model.onnx)
     ctx.head = "nhwc"
