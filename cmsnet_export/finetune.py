@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch.optim.swa_utils import update_bn
 
-from .data.kamino import Frame, load_frames, normalise_batch
+from .data.kamino import Frame, load_frames, normalise_batch, spread
 from .data.sample import builtin_sample
 from .errors import CmsnetError
 from .models.cmsnet import CMSNet
@@ -207,6 +207,7 @@ class _Run:
     images: np.ndarray
     labels: np.ndarray
     val_images: np.ndarray | None
+    val_frames: list[str]  # root-relative, for the report: early stopping is fitted on them
     optimizer: torch.optim.Optimizer
     augment: AugmentConfig
     per_epoch: int
@@ -233,10 +234,15 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
     return _finish(run, state, resumed_from, diverged, loss)
 
 
+def _selected(ctx: StepContext, selection: FrameSelection) -> list[Frame]:
+    """The selection's frames, spread over its split when it takes fewer than all."""
+    frames = ctx.data.split(selection.split)
+    return spread(frames, selection.count) if selection.count else frames
+
+
 def _prepare(ctx: StepContext, config: FinetuneOptions) -> _Run:
     """The training frames (a split, plus generated ones), the val frames, the optimizer."""
-    selected = ctx.data.split(config.frames.split)[: config.frames.count]
-    frames, images, labels = ctx.load(selected)
+    frames, images, labels = ctx.load(_selected(ctx, config.frames))
     if config.frames.generated:
         extra = builtin_sample(
             config.frames.generated, GENERATED_SEED + ctx.seed, ctx.input_size
@@ -246,9 +252,7 @@ def _prepare(ctx: StepContext, config: FinetuneOptions) -> _Run:
         images, labels = np.concatenate([images, more]), np.concatenate([labels, more_labels])
     if len(images) < 2:
         raise CmsnetError(f"fine-tuning needs at least 2 usable {config.frames.split} frames")
-    val_images = (
-        ctx.load(ctx.data.split(config.val.split)[: config.val.count])[1] if config.val else None
-    )
+    val_frames, val_images = ctx.load(_selected(ctx, config.val))[:2] if config.val else ([], None)
     per_epoch = math.ceil(len(images) / config.batch_size)
     parameters = ctx.model.parameters()
     optimizer: torch.optim.Optimizer = (
@@ -263,6 +267,7 @@ def _prepare(ctx: StepContext, config: FinetuneOptions) -> _Run:
         images,
         labels,
         val_images,
+        [f.rel for f in val_frames],
         optimizer,
         AugmentConfig.model_validate({"crop": config.crop}),
         per_epoch,
@@ -351,8 +356,8 @@ def _budget_steps(run: _Run, probe_cpu: float) -> int:
     val after each epoch costs (an epoch's share of it, estimated as one step per val frame)."""
     assert run.config.cpu_minutes is not None
     per_step = max(probe_cpu / BUDGET_PROBE_STEPS, 1e-6)
-    val_frames = 0 if run.val_images is None else len(run.val_images)
-    per_epoch_cpu = per_step * (run.per_epoch + val_frames)
+    val_count = 0 if run.val_images is None else len(run.val_images)
+    per_epoch_cpu = per_step * (run.per_epoch + val_count)
     epochs = run.config.cpu_minutes * 60 / per_epoch_cpu
     steps = max(BUDGET_PROBE_STEPS, int(epochs * run.per_epoch))
     run.ctx.log(
@@ -426,6 +431,7 @@ def _finish(
         "cpu_seconds": round(state["cpu"], 1),
         "threads": ctx.threads,
         "val": history,
+        "val_frames": run.val_frames,
         "kept_epoch": (
             min(history, key=lambda r: r["kl"])["epoch"]
             if state["best"] is not None

@@ -149,11 +149,15 @@ def choose_ratios(
     table: dict[str, dict[float, dict[str, float]]],
     key: str,
     fits: Callable[[dict[str, float]], bool],
+    *,
+    spend: bool,
 ) -> dict[str, float]:
     """The least sensitive choice that ``fits`` (the targets, checked on the network as pruned
-    with it), λ per unit of ``key`` ("macs" or "ms") bisected on a log scale. The largest ratios
-    everywhere are the last resort; if even they do not fit they are returned and the caller
-    says so."""
+    with it), λ per unit of ``key`` ("macs" or "ms") bisected on a log scale, then, with
+    ``spend``, the budget it leaves spent where it helps most. Only a priced cost that has a
+    bound of its own is spent: priced by time under a MAC bound alone, spending the MACs left
+    would give them back to the slow blocks the price cut. The largest ratios everywhere are the
+    last resort; if even they do not fit they are returned and the caller says so."""
     low, high = 1e-18, 1e3
     best = _choose(table, high, key)
     if not fits(best):
@@ -165,7 +169,37 @@ def choose_ratios(
             high, best = mid, ratios
         else:
             low = mid
-    return best
+    return _spend(table, best, key, fits) if spend else best
+
+
+def _spend(
+    table: dict[str, dict[float, dict[str, float]]],
+    ratios: dict[str, float],
+    key: str,
+    fits: Callable[[dict[str, float]], bool],
+) -> dict[str, float]:
+    """``ratios`` with the budget λ left unspent given back to the groups it helps most.
+
+    A price per unit of cost only reaches the choices on the convex hull of each group's
+    (cost, sensitivity) curve, so the bisected choice can keep well under the target (CM3 at
+    ``macs: 0.5``: 45.4 % once). Each round lowers the one group's ratio that removes the most
+    sensitivity per unit of cost added while the network still fits, until none does."""
+    ratios = dict(ratios)
+    while True:
+        steps = []
+        for group, ratio in ratios.items():
+            rows = table[group]
+            for lower in (r for r in rows if r < ratio):
+                gain = rows[ratio]["kl"] - rows[lower]["kl"]
+                added = rows[lower][key] - rows[ratio][key]
+                if gain > 0:
+                    steps.append((gain / max(added, 1e-30), group, lower))
+        for _, group, lower in sorted(steps, reverse=True):
+            if fits(candidate := {**ratios, group: lower}):
+                ratios = candidate
+                break
+        else:
+            return ratios
 
 
 def search_report(

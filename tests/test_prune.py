@@ -809,3 +809,73 @@ def test_feature_distillation_adds_the_block_outputs_distance(tiny_checkpoint: P
         plain = float(_loss(FinetuneOptions(), student, teacher, x, y))
         with_features = float(_loss(FinetuneOptions(features=0.5), student, teacher, x, y))
     assert with_features - plain == pytest.approx(0.5 * distance, rel=1e-4)
+
+
+def test_the_search_refit_and_early_stopping_frames_span_their_split(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    """A split lists its conditions and sequences one after another and consecutive frames are
+    near duplicates, so the few frames a search, a refit and early stopping are fitted on are
+    spread over the split (its first and last frames among them), not its first few frames of one
+    scene: the shipped CM3 search once measured every sensitivity on four frames of one day
+    sequence, and its refit on sixteen day frames."""
+    from cmsnet_export.data.kamino import sequence_of
+
+    steps = (
+        "  - remove: {softmax: argmax, dropout: true}\n"
+        "  - prune: {macs: 0.8, reconstruct: {frames: 3, held_out: 1, positions: 256}, "
+        "search: {ratios: [0.5], frames: 3, split: train}}\n"
+        "  - finetune: {steps: 1, batch_size: 2, crop: null, val: {split: train, count: 3}}\n"
+        "  - export: {opset: 17}\n"
+    )
+    recipe, _ = load_recipe(write_recipe(tmp_path / "r.yaml", tiny_checkpoint, tiny_data, steps))
+    ctx = build_context(recipe, tmp_path / "work", log=lambda _: None)
+    checks = [STEPS[s.name].apply(s.config, ctx).checks for s in recipe.steps[:3]]
+    train = [f.rel for f in scan_kamino(tiny_data).split("train")]
+    assert len(train) >= 8 and len({sequence_of(f) for f in train}) >= 3  # a split worth spreading
+    refit = checks[1]["reconstruction"]
+    assert not set(refit["frames"]) & set(refit["held_out"])
+    chosen = {
+        "search": checks[1]["search"]["frames"],
+        "refit": refit["frames"] + refit["held_out"],
+        "early stopping": checks[2]["val_frames"],
+    }
+    for what, frames in chosen.items():
+        assert len(set(frames)) == len(frames) and set(frames) <= set(train), what
+        assert train[0] in frames and train[-1] in frames, (what, frames)
+        assert len({sequence_of(f) for f in frames}) >= 3, (what, frames)
+
+
+def test_the_search_spends_its_mac_budget(tiny_data: Path, tmp_path: Path) -> None:
+    """A price per MAC reaches only the convex hull of each group's (MACs, sensitivity) curve,
+    so a bisected price alone can stop well under the target (45 % of CM3's MACs for a target
+    of 50 % once). What the search chooses is maximal: pruned here through the step itself,
+    lowering any group's ratio to any smaller candidate puts the network over the target."""
+    checkpoint = shipped_cm3_at(TINY_INPUT, tmp_path)
+    steps = (
+        "  - remove: {softmax: argmax, dropout: true}\n"
+        "  - prune: {macs: 0.6, search: {ratios: [0.25, 0.5, 0.75], frames: 1}}\n"
+        "  - export: {opset: 17}\n"
+    )
+    recipe, _ = load_recipe(write_recipe(tmp_path / "r.yaml", checkpoint, tiny_data, steps))
+    ctx = build_context(recipe, tmp_path / "work", log=lambda _: None)
+    remove, prune = recipe.steps[:2]
+    STEPS["remove"].apply(remove.config, ctx)
+    unpruned = copy.deepcopy(ctx.model)
+    whole = sum(r.macs for r in layer_table(unpruned, TINY_INPUT))
+    search = STEPS["prune"].apply(prune.config, ctx).checks["search"]
+    chosen = search["chosen"]
+
+    def share(ratios: dict[str, float]) -> float:
+        ctx.model = copy.deepcopy(unpruned)
+        STEPS["prune"].apply(type(prune.config).model_validate({"ratio": ratios}), ctx)
+        return sum(r.macs for r in layer_table(ctx.model, TINY_INPUT)) / whole
+
+    assert share(chosen) == pytest.approx(search["macs_share"]) and search["macs_share"] <= 0.6
+    lowered = [
+        {**chosen, group: lower}
+        for group, ratio in chosen.items()
+        for lower in (0.0, 0.25, 0.5)
+        if lower < ratio
+    ]
+    assert lowered and all(share(ratios) > 0.6 for ratios in lowered)

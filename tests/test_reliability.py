@@ -81,10 +81,22 @@ class _Run:
         self.proc.wait(timeout=30)
         raise AssertionError(f"never saw {text!r} within {timeout} s; output:\n{self.seen}")
 
-    def kill(self, sig: signal.Signals, timeout: float = 60) -> str:
-        """Send ``sig``, wait for the process to end, and return everything it printed."""
+    def kill(self, sig: signal.Signals, timeout: float = 180) -> str:
+        """Send ``sig``, wait for the process to end, and return everything it printed.
+
+        The deadline guards against a hang, it times nothing: a run inside a long C call sees
+        SIGTERM only when the call returns, and a CI host under load once took over 60 s. A run
+        that outlives it is killed, and the failure shows what it printed."""
         self.proc.send_signal(sig)
-        self.proc.wait(timeout=timeout)
+        try:
+            self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(timeout=30)
+            self._collect(10)
+            raise AssertionError(
+                f"still running {timeout} s after {sig.name}; output:\n{self.seen}"
+            ) from None
         self._collect(10)
         return self.seen
 

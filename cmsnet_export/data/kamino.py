@@ -16,7 +16,7 @@ from collections import Counter, defaultdict
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -96,12 +96,16 @@ class KaminoSet:
         }
 
 
-def spread(frames: Sequence[Frame], n: int) -> list[Frame]:
+_Item = TypeVar("_Item")
+
+
+def spread(frames: Sequence[_Item], n: int) -> list[_Item]:
     """``n`` frames evenly spaced over ``frames`` (all of them when there are fewer).
 
-    For commands that look at a few frames of a split: a split lists its sequences one after
-    another, and consecutive frames of one sequence are near duplicates, so the first ``n`` would
-    measure one scene ``n`` times.
+    For anything that looks at a few frames of a split (a check, a search, a refit, early
+    stopping): a split lists its conditions and sequences one after another, and consecutive
+    frames of one sequence are near duplicates, so the first ``n`` would measure one scene of one
+    condition ``n`` times.
     """
     if n >= len(frames):
         return list(frames)

@@ -68,13 +68,7 @@ def adaround(
     """Round every quantized conv of the int8 graph ``quantizer`` last wrote, layer by layer;
     returns the float graph it quantized with the rounded weights, and the per-layer record
     (output error with nearest and adaptive rounding on held-out frames, weights moved)."""
-    float_graph, student, teacher = replay(
-        quantizer.out,
-        quantizer.float_input,
-        quantizer.reference,
-        quantizer.preset.weight_grid,
-        export_size,
-    )
+    float_graph, student, teacher = replay(quantizer, export_size)
     log(f"quantize: AdaRound of {len(student.convs)} int8 conv(s) on {len(inputs)} frame(s)")
     torch.manual_seed(config.seed)
     batch = _crops(torch.from_numpy(inputs), config.crop, config.seed)

@@ -48,13 +48,7 @@ def quantization_aware_training(
     """Train the int8 graph ``quantizer`` last wrote, write it again from the trained weights
     and learned ranges; returns the trained float graph (for later budget rounds) and the
     fine-tune's record for the report."""
-    float_graph, student, teacher = replay(
-        quantizer.out,
-        quantizer.float_input,
-        quantizer.reference,
-        quantizer.preset.weight_grid,
-        ctx.input_size,
-    )
+    float_graph, student, teacher = replay(quantizer, ctx.input_size)
     ctx.log(
         f"quantize: quantization-aware fine-tuning of {len(student.convs)} int8 conv(s) and "
         f"{len(student.quantizers)} activation scale(s)"

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import onnx
@@ -43,6 +43,9 @@ from torch import nn
 
 from ..errors import RecipeError
 from .weights import WeightGrid
+
+if TYPE_CHECKING:
+    from .quantizer import QdqQuantizer
 
 #: What ONNX's QuantizeLinear saturates to, per output type.
 _QUANT_RANGE = {np.dtype(np.uint8): (0, 255), np.dtype(np.int8): (-128, 127)}
@@ -508,18 +511,16 @@ class QdqNetwork(nn.Module):
 
 
 def replay(
-    qdq_path: Any,
-    float_path: Any,
-    reference: onnx.ModelProto,
-    grid: WeightGrid,
-    export_size: tuple[int, int],
+    quantizer: QdqQuantizer, export_size: tuple[int, int]
 ) -> tuple[onnx.ModelProto, QdqNetwork, QdqNetwork]:
-    """The float graph a quantizer started from, its int8 graph replayed (the student, from that
-    float graph's weights: bias corrections included) and ``reference`` replayed (the teacher,
-    frozen): the float network before any correction, which the int8 one is fitted to."""
-    float_graph = onnx.load(str(float_path))
+    """The float graph the quantizer's last int8 graph was made from, that int8 graph replayed
+    (the student, from the float graph's weights: bias corrections included) and the quantizer's
+    reference replayed (the teacher, frozen): the float network before any correction, which the
+    int8 one is fitted to."""
+    grid, reference = quantizer.preset.weight_grid, quantizer.reference
+    float_graph = onnx.load(str(quantizer.float_input))
     weights = {i.name: numpy_helper.to_array(i) for i in float_graph.graph.initializer}
-    student = QdqNetwork(onnx.load(str(qdq_path)), weights, grid, export_size)
+    student = QdqNetwork(onnx.load(str(quantizer.out)), weights, grid, export_size)
     own = {i.name: numpy_helper.to_array(i) for i in reference.graph.initializer}
     teacher = QdqNetwork(reference, own, grid, export_size).eval()
     for parameter in teacher.parameters():

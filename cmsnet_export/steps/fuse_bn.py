@@ -14,7 +14,7 @@ import torch
 from pydantic import Field
 from torch import nn
 
-from ..data.kamino import normalise_batch
+from ..data.kamino import normalise_batch, spread
 from .base import StepConfig, StepContext, StepResult
 
 
@@ -53,7 +53,7 @@ def fuse_model(model: nn.Module) -> int:
 
 def apply(config: FuseBnConfig, ctx: StepContext) -> StepResult:
     model = ctx.model.eval()
-    frames = ctx.data.split("train")[: config.check_frames] if config.check_frames else []
+    frames = spread(ctx.data.split("train"), config.check_frames) if config.check_frames else []
     images = normalise_batch(ctx.load(frames)[1]) if frames else None
     # no autograd: with it, four full-resolution frames kept every activation alive (3 GB here)
     with torch.no_grad():

@@ -28,7 +28,7 @@ from pydantic import Field, field_validator, model_validator
 from torch import nn
 
 from ..conv_latency import ConvTimer
-from ..data.kamino import normalise_batch
+from ..data.kamino import Frame, normalise_batch, spread
 from ..errors import RecipeError
 from ..models.cmsnet import CMSNet
 from ..models.counting import LayerCount, layer_table
@@ -168,7 +168,7 @@ def _importance(config: PruneConfig, model: CMSNet, ctx: StepContext) -> tp.impo
             )
         return tp.importance.BNScaleImportance()
     # taylor: |w · ∂L/∂w| needs the loss gradient of a few labelled train frames
-    _, images, labels = ctx.load(ctx.data.split("train")[: config.taylor_frames])
+    _, images, labels = ctx.load(spread(ctx.data.split("train"), config.taylor_frames))
     model.zero_grad(set_to_none=True)
     model.eval()  # BN statistics and dropout as at inference: rank what will be deployed
     logits = model.logits(torch.from_numpy(normalise_batch(images)))
@@ -234,28 +234,38 @@ class _RefitFrames:
     outputs: UnprunedOutputs
 
 
-def _frame_batches(
-    ctx: StepContext, split: str, count: int, what: str
-) -> tuple[list[str], list[torch.Tensor]]:
-    """``count`` frames of ``split`` as normalised one-frame batches (an error if too few)."""
-    frames = ctx.data.split(split)[:count]
+def _pick(ctx: StepContext, split: str, count: int, what: str) -> list[Frame]:
+    """``count`` frames spread over ``split`` (an error if it has fewer)."""
+    frames = spread(ctx.data.split(split), count)
     if len(frames) < count:
         raise RecipeError(
             f"prune.{what}: {count} {split} frames wanted, the data has {len(frames)}"
         )
+    return frames
+
+
+def _batches(ctx: StepContext, frames: list[Frame]) -> list[torch.Tensor]:
+    """``frames`` as normalised one-frame batches."""
     _, images, _ = ctx.load(frames)
-    batches = [torch.from_numpy(normalise_batch(images[i : i + 1])) for i in range(len(images))]
-    return [f.rel for f in frames], batches
+    return [torch.from_numpy(normalise_batch(images[i : i + 1])) for i in range(len(images))]
 
 
 def _refit_frames(config: ReconstructConfig, ctx: StepContext) -> _RefitFrames:
-    names, batches = _frame_batches(ctx, "train", config.frames + config.held_out, "reconstruct")
-    fit, held_out = batches[: config.frames], batches[config.frames :]
-    return _RefitFrames(names, UnprunedOutputs(copy.deepcopy(ctx.model), fit, held_out, config))
+    """Fit and held-out frames spread over the train split, the held-out ones among the fit's."""
+    frames = _pick(ctx, "train", config.frames + config.held_out, "reconstruct")
+    held = {f.rel for f in spread(frames, config.held_out)}
+    fit = [f for f in frames if f.rel not in held]
+    held_out = [f for f in frames if f.rel in held]
+    return _RefitFrames(
+        [f.rel for f in fit + held_out],
+        UnprunedOutputs(
+            copy.deepcopy(ctx.model), _batches(ctx, fit), _batches(ctx, held_out), config
+        ),
+    )
 
 
 def _refit(frames: _RefitFrames, ctx: StepContext, model: nn.Module) -> dict[str, Any]:
-    """The refit on the first train frames, its error measured on the next ones."""
+    """The refit on its fit frames, its error measured on its held-out ones."""
     fitted = frames.outputs.config.frames
     ctx.log(f"prune: refitting the convs that lost inputs on {fitted} train frame(s)")
     rows = reconstruct(model, frames.outputs, ctx.log)
@@ -280,12 +290,13 @@ def _search(
             f"prune.search.split: {search.split!r} is the eval split; the search is fitted on "
             "another (val) and reported on the eval split"
         )
-    names, batches = _frame_batches(ctx, search.split, search.frames, "search")
+    frames = _pick(ctx, search.split, search.frames, "search")
+    names, batches = [f.rel for f in frames], _batches(ctx, frames)
     model = ctx.model
 
     outputs = refit.outputs if refit is not None else None
     if outputs is not None and search.refit_frames is not None:
-        fit = outputs.batches["fit"][: search.refit_frames]
+        fit = spread(outputs.batches["fit"], search.refit_frames)
         outputs = UnprunedOutputs(outputs.unpruned, fit, [], outputs.config)
 
     def prune(candidate: nn.Module, ratios: dict[str, float]) -> None:
@@ -330,7 +341,7 @@ def _search(
     )
     table = measure_sensitivities(model, groups, search, prune, batches, cost, ctx.log)
     key = "ms" if search.price == "latency" else "macs"
-    ratios = choose_ratios(table, key, fits)
+    ratios = choose_ratios(table, key, fits, spend=key in targets)
     chosen = {g: ratios.get(g, 0.0) for g in groups}
     shares = {k: v / whole[k] for k, v in cost_with(chosen).items()}
     ctx.log(
