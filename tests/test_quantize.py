@@ -1045,9 +1045,11 @@ def test_float_islands_are_priced_against_the_graph_fully_int8(
     # the same graph with and without the islands, both timed in one interleaved loop
     assert cost["convs_in_float"]["artifact"] > cost["convs_in_float"]["fully_int8"]
     assert cost["artifact_p50_ms"] > 0 and cost["fully_int8_p50_ms"] > 0
-    assert cost["slowdown"] == pytest.approx(
-        cost["artifact_p50_ms"] / cost["fully_int8_p50_ms"], rel=0.01
-    )
+    # the report rounds the medians to 0.01 ms and the ratio of the unrounded ones to 0.001: at
+    # this size (about 0.5 ms) the rounded medians alone can move their ratio by over 1 %
+    artefact, full, half = cost["artifact_p50_ms"], cost["fully_int8_p50_ms"], 0.005
+    assert (artefact - half) / (full + half) - 5e-4 <= cost["slowdown"]
+    assert cost["slowdown"] <= (artefact + half) / (full - half) + 5e-4
     (tmp_path / "plain").mkdir()
     _, plain = _quantize(tmp_path / "plain", dataset, models["argmax"])
     assert (
