@@ -7,8 +7,10 @@ A report scores its artefact on the data it was made from. This scores files alr
 other frames (a freshly generated set of another seed, a real Kamino root): the recipe names the
 reference (the PyTorch network of its checkpoint, the one its report compares with), and every file is
 run as its metadata says (a TensorRT file through the engine's stand-in) and compared with that
-reference frame by frame: pixel agreement, mIoU and headline mIoU drop, the worst condition.
-Nothing is trained or calibrated, so it is as cheap as two evaluations.
+reference frame by frame: pixel agreement, mIoU and headline mIoU drop, the worst condition, each
+with its 90 % interval (paired bootstrap over sequences), and every file's agreement minus the
+first file's, resampled together (does the second file agree better, or is it noise?). Nothing is
+trained or calibrated, so it is as cheap as two evaluations.
 """
 
 from __future__ import annotations
@@ -18,8 +20,8 @@ from pathlib import Path
 
 from cmsnet_export.log_setup import quiet_onnxruntime
 from cmsnet_export.metrics import miou_drop_pp
-from cmsnet_export.scoring import worst_condition
-from cmsnet_export.variants import RecipeVariants
+from cmsnet_export.report.format import pct_interval, pp_interval
+from cmsnet_export.variants import RecipeVariants, row_figures
 
 
 def main() -> None:
@@ -46,21 +48,25 @@ def main() -> None:
             f"\nagainst {v.recipe.model.arrangement or 'the reference'} on {v.base.data.source}\n"
         )
         print(
-            "| artefact | split | frames | pixel agreement % | mIoU drop pp | headline drop pp | worst condition pp |"
+            "| artefact | split | frames | pixel agreement % | mIoU drop pp | headline drop pp "
+            "| worst condition pp | agreement vs the first file, pp |"
         )
-        print("|---|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|")
+        first = next(iter(files))
         for split in args.splits.split(","):
             scored = v.score(files, split, args.threads)
             reference = scored["reference"]
             for name in files:
-                result = scored[name]
-                condition, drop = worst_condition(reference, result)
+                result, f = scored[name], row_figures(scored, name, v.base.class_names, first)
+                versus = "–" if f.versus_baseline is None else pp_interval(*f.versus_baseline)
                 print(
-                    f"| {name} | {split} | {reference.frames} | {100 * (result.agreement or 0):.2f} | "
-                    f"{miou_drop_pp(reference.overall.miou, result.overall.miou) or 0:.2f} | "
-                    f"{miou_drop_pp(reference.overall.miou_headline, result.overall.miou_headline) or 0:.2f} | "
-                    f"{condition} {drop:.2f} |"
+                    f"| {name} | {split} | {reference.frames} | "
+                    f"{pct_interval(f.agreement, f.agreement_interval)} | "
+                    f"{pp_interval(miou_drop_pp(reference.overall.miou, result.overall.miou), f.drop_interval)} | "
+                    f"{pp_interval(miou_drop_pp(reference.overall.miou_headline, result.overall.miou_headline), f.headline_interval)} | "
+                    f"{f.worst_condition} {pp_interval(f.worst_drop, f.worst_interval)} | {versus} |"
                 )
+        print("\n(brackets: 90 % intervals, paired bootstrap over the split's sequences)")
 
 
 if __name__ == "__main__":

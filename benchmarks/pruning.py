@@ -13,7 +13,9 @@ ship in FP32 at that point. Accuracy is against the unpruned PyTorch FP32 refere
 the "choose on" columns on the val split (``--choose-on``), the others on the recipe's eval frames,
 so a row picked by its val numbers is reported on frames the choice never saw. Latency is ONNX
 Runtime, all variants timed interleaved in one loop so machine drift hits them alike. Prints a
-Markdown table; ``--plot`` writes mIoU and pixel agreement against latency.
+Markdown table, each figure with its 90 % interval and each row's agreement minus the first
+fine-tune's (paired bootstrap over sequences); ``--plot`` writes mIoU and pixel agreement against
+latency.
 """
 
 from __future__ import annotations
@@ -34,12 +36,13 @@ from cmsnet_export.models.cmsnet import CMSNet
 from cmsnet_export.models.counting import count_macs
 from cmsnet_export.onnx_graph import conv_macs
 from cmsnet_export.reconstruction import ReconstructConfig
-from cmsnet_export.scoring import Evaluation, worst_condition
+from cmsnet_export.report.format import pct_interval, pp_interval
+from cmsnet_export.scoring import Evaluation
 from cmsnet_export.steps import STEPS
 from cmsnet_export.steps.base import StepContext
 from cmsnet_export.steps.finetune import FinetuneConfig
 from cmsnet_export.steps.prune import PruneConfig
-from cmsnet_export.variants import RecipeVariants, completed_change
+from cmsnet_export.variants import RecipeVariants, RowFigures, completed_change, row_figures
 
 #: the finetune fields that set how long it trains: a change giving one replaces the recipe's
 LENGTHS = {"epochs", "steps", "cpu_minutes"}
@@ -123,7 +126,7 @@ def _run(v: RecipeVariants, args: argparse.Namespace, parser: argparse.ArgumentP
         f"{len(v.frames)} frames of split {v.recipe.data.eval_split}; {args.iterations} "
         f"interleaved runs, {args.threads} threads\n"
     )
-    points = _print_table(variants, rows, chosen_on, results, timed)
+    points = _print_table(v, variants, rows, chosen_on, results, timed)
     if args.plot is not None:
         _plot(points, args.plot)
         print(f"\nwrote {args.plot}")
@@ -252,6 +255,7 @@ def _plain_torch_pruning(
 
 
 def _print_table(
+    v: RecipeVariants,
     variants: dict[str, Path],
     rows: dict[str, dict[str, Any]],
     chosen_on: dict[str, Evaluation],
@@ -261,39 +265,56 @@ def _print_table(
     """The Markdown table; returns (name, mean ms, mIoU %, agreement %) per variant for the plot.
 
     The "choose on" columns (agreement and headline mIoU drop on the val split) are the ones to
-    pick a row by; the eval split's columns are what the row then delivers.
+    pick a row by; the eval split's columns are what the row then delivers. Every figure has its
+    90 % interval, and each row's agreement minus the baseline row's is resampled together with
+    it: trials from the same pruned weights a tenth of a point apart are told from noise by that
+    difference, not by their overlapping intervals.
     """
     ref, ref_chosen = results["reference"].overall, chosen_on["reference"].overall
     full_macs = conv_macs(variants["unpruned"])
+    names = v.base.class_names
+    # the row the others are paired with: the first fine-tune (the --finetunes trials' own
+    # baseline), else the first pruned row
+    tuned = [n for n in variants if rows[n]["distill"] not in ("–", "no")]
+    baseline = (tuned or [n for n in variants if n != "unpruned"] or ["unpruned"])[0]
+    print(f"(agreement vs {baseline!r}: each row's minus that row's, resampled together)\n")
     print(
         "| ratio | importance | refit | fine-tune | steps | val KL → kept (epoch) | conv GMAC | MACs % | choose on: agreement % "
-        "| choose on: headline drop pp | mIoU % | drop pp | headline drop pp | worst condition pp "
-        "| pixel agreement % | mean ms | speedup vs PyTorch | fine-tune min |"
+        "| choose on: agreement vs baseline pp | choose on: headline drop pp | mIoU % | drop pp "
+        "| headline drop pp | worst condition pp | pixel agreement % | agreement vs baseline pp "
+        "| mean ms | speedup vs PyTorch | fine-tune min |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     points = []
     for name, path in variants.items():
         s, row, macs = results[name].overall, rows[name], conv_macs(path)
-        c = chosen_on[name]
+        c, chosen = chosen_on[name], row_figures(chosen_on, name, names, baseline)
+        read = row_figures(results, name, names, baseline)
         ms = timed[name]["mean_ms"]
-        condition, condition_drop = worst_condition(results["reference"], results[name])
         distilled = row["distill"]
         refit = {True: "yes", False: "no"}.get(row.get("reconstruct", "–"), "–")
         minutes = f"{row['minutes']:.1f}" if "minutes" in row else "–"
         print(
             f"| {row['ratio']} | {row['importance']} | {refit} | {distilled} | "
             f"{row.get('steps', '–')} | {row.get('kl', '–')} | {macs / 1e9:.2f} | "
-            f"{100 * macs / full_macs:.1f} | {100 * (c.agreement or 0):.2f} | "
-            f"{miou_drop_pp(ref_chosen.miou_headline, c.overall.miou_headline) or 0:.2f} | "
+            f"{100 * macs / full_macs:.1f} | "
+            f"{pct_interval(chosen.agreement, chosen.agreement_interval)} | "
+            f"{_versus(chosen)} | "
+            f"{pp_interval(miou_drop_pp(ref_chosen.miou_headline, c.overall.miou_headline), chosen.headline_interval)} | "
             f"{100 * (s.miou or 0):.2f} | "
-            f"{miou_drop_pp(ref.miou, s.miou) or 0:.2f} | "
-            f"{miou_drop_pp(ref.miou_headline, s.miou_headline) or 0:.2f} | "
-            f"{condition} {condition_drop:.2f} | "
-            f"{100 * (results[name].agreement or 0):.2f} | {ms:.1f} | "
-            f"{timed['reference']['mean_ms'] / ms:.2f} | {minutes} |"
+            f"{pp_interval(miou_drop_pp(ref.miou, s.miou), read.drop_interval)} | "
+            f"{pp_interval(miou_drop_pp(ref.miou_headline, s.miou_headline), read.headline_interval)} | "
+            f"{read.worst_condition} {pp_interval(read.worst_drop, read.worst_interval)} | "
+            f"{pct_interval(read.agreement, read.agreement_interval)} | {_versus(read)} | "
+            f"{ms:.1f} | {timed['reference']['mean_ms'] / ms:.2f} | {minutes} |"
         )
-        points.append((name, ms, 100 * (s.miou or 0), 100 * (results[name].agreement or 0)))
+        points.append((name, ms, 100 * (s.miou or 0), 100 * read.agreement))
+    print("\n(brackets: 90 % intervals, paired bootstrap over each split's sequences)")
     return points
+
+
+def _versus(figures: RowFigures) -> str:
+    return "–" if figures.versus_baseline is None else pp_interval(*figures.versus_baseline)
 
 
 def _plot(points: list[tuple[str, float, float, float]], path: Path) -> None:

@@ -49,10 +49,11 @@ from cmsnet_export.metrics import miou_drop_pp
 from cmsnet_export.quantization import FrameReader, select_calibration_frames
 from cmsnet_export.quantization.config import QuantizeConfig
 from cmsnet_export.quantization.exactness import check_int8_exactness
+from cmsnet_export.report.format import pct_interval, pp_interval
 from cmsnet_export.runtimes import OpenVinoPredictor, OrtPredictor
-from cmsnet_export.scoring import Evaluation, evaluate, worst_condition
+from cmsnet_export.scoring import Evaluation, evaluate
 from cmsnet_export.steps import STEPS
-from cmsnet_export.variants import RecipeVariants, completed_change
+from cmsnet_export.variants import RecipeVariants, completed_change, row_figures
 
 PERCENTILE = {"method": "percentile", "percentile": 99.99}
 #: What the budget kept in float when issue 23 was filed: the stem, blocks 0–13's expansion and
@@ -356,17 +357,20 @@ def _score(
         key: _ort(path, threads, fp32) for key, path in built.items()
     }
     results: dict[str, Evaluation] = evaluate(predictors, *frames, class_names)
-    reference = results["fp32"]
+    first = next(iter(built), None)
     out = {}
     for key in built:
-        ev = results[key]
-        condition, worst = worst_condition(reference, ev)
+        f = row_figures(results, key, class_names, baseline=first, reference="fp32")
         out[key] = {
-            "miou_drop_pp": miou_drop_pp(reference.overall.miou, ev.overall.miou),
-            "worst_condition": condition,
-            "worst_drop_pp": worst,
-            "pixel_agreement": ev.agreement,
-            "agreement_per_condition": ev.agreement_per_condition,
+            "miou_drop_pp": miou_drop_pp(results["fp32"].overall.miou, results[key].overall.miou),
+            "miou_drop_pp_interval": f.drop_interval,
+            "worst_condition": f.worst_condition,
+            "worst_drop_pp": f.worst_drop,
+            "pixel_agreement": f.agreement,
+            "pixel_agreement_interval": f.agreement_interval,
+            "agreement_per_condition": results[key].agreement_per_condition,
+            # this row's agreement minus the first row's, resampled together (pp)
+            "versus_first_pp": f.versus_baseline,
         }
     return out
 
@@ -380,14 +384,16 @@ def _print_table(rows: dict[str, dict[str, Any]], brief: bool = False) -> None:
     def split(r: dict[str, Any], name: str) -> list[str]:
         s = r.get(name)
         if not s:
-            return ["–"] * 4
+            return ["–"] * 5
         per_tag = s.get("agreement_per_condition")  # runs before 2026-12-22's second: none
         lowest = min(per_tag, key=per_tag.get) if per_tag else None
+        versus = s.get("versus_first_pp")  # runs before 2026-12-24's seventh session: none
         return [
             f"{s['miou_drop_pp']:.2f}",
             f"{s['worst_condition']} {s['worst_drop_pp']:.2f}",
-            f"{100 * (s['pixel_agreement'] or 0):.2f}",
+            pct_interval(s["pixel_agreement"] or 0, s.get("pixel_agreement_interval")),
             f"{lowest} {100 * per_tag[lowest]:.2f}" if lowest else "–",
+            pp_interval(*versus) if versus else "–",
         ]
 
     def cells(r: dict[str, Any]) -> list[str]:
@@ -404,11 +410,12 @@ def _print_table(rows: dict[str, dict[str, Any]], brief: bool = False) -> None:
 
     header = [
         "variant", "val drop pp", "val worst condition pp", "val agreement %",
-        "val lowest condition agreement %", "test drop pp", "test worst condition pp",
-        "test agreement %", "test lowest condition agreement %", "convs in float", "exact here",
-        "ORT ms", "OpenVINO ms", "CPU min",
+        "val lowest condition agreement %", "val agreement vs the first row", "test drop pp",
+        "test worst condition pp", "test agreement %", "test lowest condition agreement %",
+        "test agreement vs the first row", "convs in float", "exact here", "ORT ms",
+        "OpenVINO ms", "CPU min",
     ]  # fmt: skip
-    keep = [0, 3, 5, 6, 7, 9, 10, 11, 13] if brief else list(range(len(header)))
+    keep = [0, 3, 6, 7, 8, 11, 12, 13, 15] if brief else list(range(len(header)))
     print("| " + " | ".join(header[i] for i in keep) + " |")
     print("|" + "---|" * len(keep))
     for r in rows.values():

@@ -114,6 +114,14 @@ class FinetuneOptions(BaseModel):
     crop: tuple[int, int] | None = Field(
         (241, 385), description="training crop (h, w); null: whole frames"
     )
+    cutmix: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="share of each batch's crops that get a box of another crop pasted in "
+        "(CutMix): the teacher labels the mixed crop, so the student is matched to it on "
+        "scenes no frame holds; 0: off",
+    )
     recalibrate_bn: int = Field(
         0, ge=0, description="batches of train crops that re-estimate BN statistics first (0: off)"
     )
@@ -269,7 +277,7 @@ def _prepare(ctx: StepContext, config: FinetuneOptions) -> _Run:
         val_images,
         [f.rel for f in val_frames],
         optimizer,
-        AugmentConfig.model_validate({"crop": config.crop}),
+        AugmentConfig.model_validate({"crop": config.crop, "cutmix": config.cutmix}),
         per_epoch,
         None if config.cpu_minutes else config.steps or (config.epochs or 1) * per_epoch,
         _Resume(ctx, config, frames),
@@ -288,7 +296,9 @@ def _start(run: _Run) -> dict[str, Any]:
         ctx.log(f"fine-tune: resumed at step {state['step']} of {run.total} ({run.resume.path})")
         return state
     if config.recalibrate_bn:
-        recalibrate_batchnorm(model, run.images, run.augment, config, ctx.seed)
+        # BN's statistics are the frames' as inference sees them, never mixed ones
+        unmixed = run.augment.model_copy(update={"cutmix": 0.0})
+        recalibrate_batchnorm(model, run.images, unmixed, config, ctx.seed)
     history = (
         [{"epoch": 0, **agreement_with_teacher(model, ctx.reference.eval(), run.val_images)}]
         if run.val_images is not None

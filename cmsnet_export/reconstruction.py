@@ -10,7 +10,10 @@ of the layers before it. Layers are refit in graph order, each on inputs compute
 refits in place. A small ridge term keeps the solve stable when kept channels are collinear.
 
 Each layer's relative error ‖Y − Ŷ‖² / ‖Y‖² is measured before and after on held-out frames the
-fit never saw, and reported.
+fit never saw, and reported; a refit that raises it is undone (the layer keeps its pruned
+weights). Few samples per unknown overfit: at a small input the stride-16 maps hold a few dozen
+positions per frame, and 4 frames then gave block 9's projection, with 193 unknowns per output,
+a held-out error three times the one it started from.
 """
 
 from __future__ import annotations
@@ -167,6 +170,8 @@ def reconstruct(
         ridge = RIDGE * gram.diagonal().mean() * torch.eye(len(gram), dtype=gram.dtype)
         solution = torch.linalg.solve(gram + ridge, design.T @ y)  # (C_in + 1) × C_out
         weight, bias = solution[:-1].T, solution[-1]
+        pruned_weight = conv.weight.detach().clone()
+        pruned_bias = None if conv.bias is None else conv.bias.detach().clone()
         with torch.no_grad():
             conv.weight.copy_(weight.reshape(conv.weight.shape).to(conv.weight.dtype))
             if conv.bias is None:
@@ -174,7 +179,32 @@ def reconstruct(
             else:
                 conv.bias.copy_(bias.to(conv.bias.dtype))
         if measure:
-            after = _relative_error(conv, x_held, y_held)
-            rows.append({"layer": name, "error_before": before, "error_after": after})
-            log(f"prune: refit {name}: held-out relative error {before:.4f} → {after:.4f}")
+            refit = _relative_error(conv, x_held, y_held)
+            kept = refit < before
+            if not kept:  # the held-out frames say the fit learnt its samples, not the layer
+                with torch.no_grad():
+                    conv.weight.copy_(pruned_weight)
+                    if pruned_bias is None:
+                        conv.bias = None
+                    else:
+                        conv.bias.copy_(pruned_bias)
+            rows.append(
+                {
+                    "layer": name,
+                    "error_before": before,
+                    "error_refit": refit,
+                    "kept": kept,
+                    # the layer as the step leaves it
+                    "error_after": refit if kept else before,
+                }
+            )
+            log(
+                f"prune: refit {name}: held-out relative error {before:.4f} → {refit:.4f}"
+                + (
+                    ""
+                    if kept
+                    else f", worse: undone ({len(x)} samples for {design.shape[1]} "
+                    "unknowns per output)"
+                )
+            )
     return rows

@@ -122,13 +122,7 @@ def robustness(
     def score(impaired: np.ndarray, what: str) -> dict[str, Any]:
         res = evaluate(predictors, kept, impaired, labels, checkpoint.class_names, description=what)
         ref, art = res["reference"], res["artifact"]
-        counts = Counts.of(
-            kept,
-            {"reference": ref.frame_matrices, "artifact": art.frame_matrices},
-            checkpoint.class_names,
-            pixels=[lb.size for lb in labels],
-            agree=art.frame_agreement,
-        )
+        counts = Counts.paired(ref, art, checkpoint.class_names)
         intervals = paired_intervals(counts)
         return {
             "reference_miou": ref.overall.miou,

@@ -37,6 +37,9 @@ class Evaluation:
     frame_matrices: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 0)), repr=False)
     #: N: each frame's pixels labelled as the first predictor labels them
     frame_agreement: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
+    #: the N frames scored, and each one's pixels: what a bootstrap over their sequences needs
+    scored_frames: list[Frame] = field(default_factory=list, repr=False)
+    frame_pixels: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -89,7 +92,7 @@ def evaluate(
             bar.advance(task)
     pixels = max(1, int(labels[: len(frames)].size))
     tags = sorted({t for f in frames for t in f.tags})
-    frame_pixels = int(labels[0].size) if len(frames) else 1
+    frame_pixels = np.array([lb.size for lb in labels[: len(frames)]], dtype=np.int64)
     masks = {t: np.array([t in f.tags for f in frames]) for t in tags}
     return {
         n: Evaluation(
@@ -101,11 +104,13 @@ def evaluate(
             frames_per_condition=dict(Counter(t for f in frames for t in f.tags)),
             agreement=int(agree[n].sum()) / pixels,
             agreement_per_condition={
-                t: int(agree[n][m].sum()) / (int(m.sum()) * frame_pixels) for t, m in masks.items()
+                t: int(agree[n][m].sum()) / int(frame_pixels[m].sum()) for t, m in masks.items()
             },
             predictions=kept[n],
             frame_matrices=matrices[n],
             frame_agreement=agree[n],
+            scored_frames=list(frames),
+            frame_pixels=frame_pixels,
         )
         for n in names
     }

@@ -50,6 +50,13 @@ class AugmentConfig(BaseModel):
     brightness: float = Field(0.2, ge=0)
     contrast: float = Field(0.2, ge=0)
     noise: float = Field(0.03, ge=0, description="std of Gaussian noise on the [-1, 1] input")
+    cutmix: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="share of a batch's crops that get a box of another crop of the batch pasted "
+        "in, its labels with it (CutMix, Yun et al. 2019); 0: off",
+    )
 
 
 class TrainConfig(BaseModel):
@@ -125,7 +132,37 @@ def augment_batch(
     x = x * gain[:, None, None, None] + shift[:, None, None, None]
     if cfg.noise:
         x = x + torch.from_numpy(rng.normal(0, cfg.noise, x.shape).astype(np.float32))
+    if cfg.cutmix:
+        x, y = cutmix(x, y, cfg.cutmix, rng)
     return x.clamp(-1, 1).contiguous(), y.contiguous()
+
+
+def cutmix(
+    x: torch.Tensor, y: torch.Tensor, share: float, rng: np.random.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``share`` of the crops (each drawn alone), each with a box of another crop pasted in at
+    the same place, labels alike: a scene no frame holds, whose labels stay exact (a pixel's
+    label moves with it). The box covers 1 − λ of the crop, λ uniform, as Yun et al. draw it.
+
+    For distillation the teacher labels the mixed crop, so the student is matched to the teacher
+    on inputs beyond the frames (Beyer et al. 2022's "function matching").
+    """
+    n, _, h, w = x.shape
+    if n < 2:
+        return x, y
+    order = rng.permutation(n)
+    donor = dict(zip(order.tolist(), np.roll(order, 1).tolist(), strict=True))  # never itself
+    mixed_x, mixed_y = x.clone(), y.clone()
+    for i in range(n):
+        if rng.random() >= share:
+            continue
+        side = np.sqrt(1.0 - rng.uniform())
+        bh, bw = max(1, round(h * side)), max(1, round(w * side))
+        top, left = int(rng.integers(0, h - bh + 1)), int(rng.integers(0, w - bw + 1))
+        box = (slice(top, top + bh), slice(left, left + bw))
+        mixed_x[i, :, box[0], box[1]] = x[donor[i], :, box[0], box[1]]
+        mixed_y[i, box[0], box[1]] = y[donor[i], box[0], box[1]]
+    return mixed_x, mixed_y
 
 
 def _class_weights(config: TrainConfig, labels: np.ndarray) -> torch.Tensor | None:

@@ -27,12 +27,15 @@ from collections import Counter, defaultdict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import PurePosixPath
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .data.kamino import Frame
 from .metrics import HEADLINE_CLASSES, mean_iou
+
+if TYPE_CHECKING:
+    from .scoring import Evaluation
 
 #: The report's interval: 90 %, two-sided (5th to 95th percentile of the resampled figure).
 CONFIDENCE = 0.9
@@ -115,6 +118,20 @@ class Counts:
                 if agree is None
                 else np.array([np.asarray(agree)[cells[k]].sum() for k in keys], dtype=np.int64)
             ),
+        )
+
+    @classmethod
+    def paired(
+        cls, reference: Evaluation, artifact: Evaluation, class_names: Sequence[str]
+    ) -> Counts:
+        """The pair as :func:`~cmsnet_export.scoring.evaluate` scored them together, the
+        reference first (so ``artifact``'s per-frame agreement is with it)."""
+        return cls.of(
+            artifact.scored_frames,
+            {"reference": reference.frame_matrices, "artifact": artifact.frame_matrices},
+            class_names,
+            pixels=artifact.frame_pixels,
+            agree=artifact.frame_agreement,
         )
 
     @property
@@ -371,8 +388,8 @@ def difference(
     """``a``'s figure minus ``b``'s, resampled together (the same units in each resample): the
     point difference and its interval; None when the two were not scored on the same units.
 
-    ``figure``: ``miou`` (the artefacts' mIoU, pp) or ``miou_drop_pp`` (each against its own
-    reference, pp).
+    ``figure``: ``miou`` (the artefacts' mIoU, pp), ``miou_drop_pp`` (each against its own
+    reference, pp) or ``pixel_agreement`` (each with its own reference, pp).
     """
     if not a.same_units(b):
         return None
@@ -382,6 +399,8 @@ def difference(
         values = 100.0 * (a.miou("artifact", w) - b.miou("artifact", w))
     elif figure == "miou_drop_pp":
         values = PairedFigures(a, w).drop() - PairedFigures(b, w).drop()
+    elif figure == "pixel_agreement" and a.agree is not None and b.agree is not None:
+        values = 100.0 * (PairedFigures(a, w).agreement() - PairedFigures(b, w).agreement())
     else:
         raise ValueError(f"no paired difference for {figure!r}")
     return float(values[0]), _interval(values[1:], len(a.units), confidence)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import copy
 import tempfile
-from collections.abc import Collection, Iterator, Mapping
+from collections.abc import Collection, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,9 +26,10 @@ from .models.cmsnet import CMSNet
 from .pipeline.build import build_context
 from .recipe import Recipe, load_recipe
 from .runtimes import OrtPredictor, TorchPredictor
-from .scoring import Evaluation, evaluate
+from .scoring import Evaluation, evaluate, worst_condition
 from .steps import STEPS, StepContext
 from .steps.base import StepConfig
+from .uncertainty import Counts, Interval, difference, paired_intervals
 
 
 def completed_change(
@@ -42,6 +43,51 @@ def completed_change(
         k: (own[k] or {}) | v if k in nested and isinstance(v, dict) else v
         for k, v in change.items()
     }
+
+
+@dataclass
+class RowFigures:
+    """A benchmark row's figures and intervals (:func:`row_figures`); drops in pp."""
+
+    agreement: float  # 0–1
+    agreement_interval: Interval | None
+    worst_condition: str
+    worst_drop: float
+    worst_interval: Interval | None
+    headline_interval: Interval | None
+    drop_interval: Interval | None
+    #: (point, interval) of the row's pixel agreement minus the baseline row's, pp
+    versus_baseline: tuple[float, Interval | None] | None
+
+
+def row_figures(
+    scored: Mapping[str, Evaluation],
+    name: str,
+    class_names: Sequence[str],
+    baseline: str | None = None,
+    reference: str = "reference",
+) -> RowFigures:
+    """``name``'s figures against ``reference``, with 90 % intervals (paired bootstrap over the
+    sequences): two rows one run apart differ by noise a point estimate does not show. With a
+    ``baseline`` row, also ``name`` minus it in pixel agreement, resampled together: whether a
+    change bought anything is that difference's interval, not two overlapping ones."""
+    counts = Counts.paired(scored[reference], scored[name], class_names)
+    intervals = paired_intervals(counts)
+    condition, drop = worst_condition(scored[reference], scored[name])
+    versus = None
+    if baseline is not None and baseline != name:
+        other = Counts.paired(scored[reference], scored[baseline], class_names)
+        versus = difference(counts, other, "pixel_agreement")
+    return RowFigures(
+        agreement=scored[name].agreement or 0.0,
+        agreement_interval=intervals["pixel_agreement"],
+        worst_condition=condition,
+        worst_drop=drop,
+        worst_interval=intervals["per_condition_drop_pp"].get(condition),
+        headline_interval=intervals["miou_headline_drop_pp"],
+        drop_interval=intervals["miou_drop_pp"],
+        versus_baseline=versus,
+    )
 
 
 @dataclass

@@ -86,7 +86,17 @@ def tiny_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tiny_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A CM3 at 65×97 trained for a few steps on ``tiny_data`` (so its labels are not constant)."""
+    """A CM3 at 65×97 trained for a few steps on ``tiny_data``, its BatchNorm statistics then
+    measured on those frames, so that it labels road and background as the frames have them.
+
+    Nine steps (3 epochs) left BN's running statistics far from the batches' (momentum 0.1), and in
+    eval mode the network called every pixel background: any two files agreed on every
+    pixel, so no test on this fixture could tell a changed network from the one it came from.
+    """
+    import torch
+
+    from cmsnet_export.checkpoint import load_checkpoint, save_checkpoint
+    from cmsnet_export.data import load_frames, normalise_batch, scan_kamino
     from cmsnet_export.train import AugmentConfig, DataConfig, TrainConfig, train
 
     out = tmp_path_factory.mktemp("ckpt") / "cm3.safetensors"
@@ -96,13 +106,24 @@ def tiny_checkpoint(tiny_data: Path, tmp_path_factory: pytest.TempPathFactory) -
         data=DataConfig(root=tiny_data),
         augment=AugmentConfig(crop=None),
         output=out,
-        epochs=3,
+        epochs=10,
         batch_size=4,
         lr=0.02,
-        val_every=3,
+        val_every=10,
     )
     assert train(config, log=lambda _: None)["finished"]
-    return out
+    trained = load_checkpoint(out)
+    _, images, _ = load_frames(scan_kamino(tiny_data).split("train"), TINY_INPUT)
+    model = trained.model
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.reset_running_stats()
+            m.momentum = None  # the plain average over the one batch below
+    model.train()
+    with torch.no_grad():
+        model(torch.from_numpy(normalise_batch(images)))
+    model.eval()
+    return save_checkpoint(model, out, trained.class_names)
 
 
 def sensitive_cm3(size: tuple[int, int] = TINY_INPUT):

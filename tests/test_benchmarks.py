@@ -11,7 +11,7 @@ from pathlib import Path
 
 import onnx
 import pytest
-from conftest import TINY_INPUT, shipped_cm3_at, write_recipe
+from conftest import shipped_cm3_at, write_recipe
 
 from cmsnet_export.cli import main
 from cmsnet_export.data import load_frames, normalise_batch, scan_kamino
@@ -37,10 +37,13 @@ def _script(name: str, *args: str) -> subprocess.CompletedProcess[str]:
 
 
 def test_quantization_benchmark_builds_the_rows_it_is_given(
-    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+    tiny_data: Path, tmp_path: Path
 ) -> None:
     steps = EXACT + "  - quantize: {calibration: {frames: 4, method: minmax}}\n"
-    recipe = write_recipe(tmp_path / "q.yaml", tiny_checkpoint, tiny_data, steps)
+    # the trained CM3 (an untrained network labels every pixel one class, which every variant
+    # then matches: the rows could not differ)
+    checkpoint = shipped_cm3_at((121, 193), tmp_path)
+    recipe = write_recipe(tmp_path / "q.yaml", checkpoint, tiny_data, steps)
     out = tmp_path / "rows.json"
     variants = {"8 frames": {"calibration": {"frames": 8}}, "head int8": {"float_head": False}}
     done = _script(
@@ -60,7 +63,21 @@ def test_quantization_benchmark_builds_the_rows_it_is_given(
     # the head quantized: three more int8 nodes, not one conv fewer in float (the stem stays)
     assert rows["head int8"]["convs_in_float"] == rows["8 frames"]["convs_in_float"] - 1
     table = [ln for ln in done.stdout.splitlines() if ln.startswith("| 8 frames |")]
-    assert len(table) == 1 and table[0].count("|") == 15  # 14 columns, lowest conditions included
+    assert len(table) == 1 and table[0].count("|") == 17  # 16 columns, lowest conditions included
+    # each row's agreement minus the first row's, resampled together: its point is the
+    # difference of the two rows' agreements, scored apart
+    for split in ("val", "test"):
+        assert rows["8 frames"][split]["versus_first_pp"] is None
+        point, _ = rows["head int8"][split]["versus_first_pp"]
+        assert point != 0.0  # the two rows label some pixels differently
+        assert point == pytest.approx(
+            100
+            * (
+                rows["head int8"][split]["pixel_agreement"]
+                - rows["8 frames"][split]["pixel_agreement"]
+            ),
+            abs=1e-9,
+        )
 
 
 def _fp32_run(checkpoint: Path, data: Path, folder: Path) -> tuple[Path, Path]:
@@ -140,7 +157,7 @@ def test_the_channels_last_head_gives_the_files_labels(tiny_data: Path, tmp_path
 
 
 def test_agreement_scores_finished_files_against_the_recipe_reference(
-    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+    tiny_data: Path, tmp_path: Path
 ) -> None:
     import numpy as np
     import onnx
@@ -150,7 +167,11 @@ def test_agreement_scores_finished_files_against_the_recipe_reference(
     from cmsnet_export.checkpoint import load_checkpoint
     from cmsnet_export.data import load_frames, normalise_batch, scan_kamino
 
-    recipe, exact = _fp32_run(tiny_checkpoint, tiny_data, tmp_path)
+    # the trained CM3 at the tiny frames' size: its labels vary (an untrained network's are one
+    # class, which a file labelling every pixel 0 would match on all of them)
+    size = (121, 193)
+    checkpoint = shipped_cm3_at(size, tmp_path)
+    recipe, exact = _fp32_run(checkpoint, tiny_data, tmp_path)
     # the same graph with class 0's classifier bias raised: it labels every pixel 0
     graph = onnx.load(str(exact))
     classifier = [n for n in graph.graph.node if n.op_type == "Conv"][-1]
@@ -170,16 +191,22 @@ def test_agreement_scores_finished_files_against_the_recipe_reference(
         for r in done.stdout.splitlines()
         if r.startswith("| ")
     }
-    assert rows["fp32/model.onnx"][3:5] == ["100.00", "0.00"]
+    # each cell's figure first, its 90 % interval after it where the split has the sequences
+    exact_row, zeros_row = rows["fp32/model.onnx"], rows["zeros/model.onnx"]
+    assert exact_row[3].startswith("100.00 %") and exact_row[4].startswith("+0.00 pp")
+    assert exact_row[7] == "– |"  # the first file is what the others are paired with
     # agreement of all-zero labels: the share of pixels the reference labels 0, computed here
     frames = scan_kamino(tiny_data).split("test")
-    _, images, _ = load_frames(frames, TINY_INPUT)
-    model = load_checkpoint(tiny_checkpoint).model.eval()
+    _, images, _ = load_frames(frames, size)
+    model = load_checkpoint(checkpoint).model.eval()
     with torch.inference_mode():
         labels = model(torch.from_numpy(normalise_batch(images))).argmax(1).numpy()
-    assert rows["zeros/model.onnx"][2] == str(len(frames))
-    assert float(rows["zeros/model.onnx"][3]) == pytest.approx(
-        100 * np.mean(labels == 0), abs=0.006
-    )
+    assert zeros_row[2] == str(len(frames))
+    share = 100 * np.mean(labels == 0)
+    assert 5 < share < 95  # a reference of more than one class, so the figures below can fail
+    assert float(zeros_row[3].split()[0]) == pytest.approx(share, abs=0.006)
+    # against the first file (which agrees on every pixel): the share minus 100 pp
+    versus = zeros_row[7].removesuffix(" |").replace("−", "-")
+    assert float(versus.split()[0]) == pytest.approx(share - 100, abs=0.006)
     missing = _script("agreement.py", str(recipe), str(tmp_path / "nope.onnx"))
     assert missing.returncode == 2 and "no such file" in missing.stderr

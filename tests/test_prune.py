@@ -130,7 +130,10 @@ def test_pruned_recipe_exports_with_the_reported_widths(
 def test_distillation_brings_the_pruned_network_closer_to_its_teacher(
     tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
 ) -> None:
-    steps = "  - prune: {ratio: 0.5}\n  - finetune: {steps: 16, lr: 0.05, val: null}\n"
+    steps = (
+        "  - prune: {ratio: 0.5}\n"
+        "  - finetune: {steps: 16, lr: 0.01, max_grad_norm: 1.0, val: null}\n"
+    )
     recipe = write_recipe(
         tmp_path / "d.yaml", tiny_checkpoint, tiny_data, steps + "  - export: {}\n"
     )
@@ -291,8 +294,18 @@ def test_pruning_benchmark_runs_at_tiny_size(
     val_frames = len(scan_kamino(tiny_data).split("val"))
     assert f"choose on the {val_frames} frames of split val, read the" in done.stdout
     assert "of split test;" in done.stdout
-    chosen = [float(r.split(" | ")[8]) for r in rows]  # val pixel agreement with the unpruned
-    assert chosen[0] == 100.0 and all(0 < a <= 100 for a in chosen)
+    cells = [r.split(" | ") for r in rows]
+    chosen = [float(c[8].split()[0]) for c in cells]  # val pixel agreement with the unpruned
+    assert chosen[0] == 100.0 and all(0 <= a <= 100 for a in chosen)
+    # each row's agreement minus the first fine-tune's (its own row: none), on val and on test,
+    # resampled together: the point is the difference of the two rows' own figures
+    baseline = next(i for i, c in enumerate(cells) if c[3] not in ("–", "no"))
+    for agreement, versus in ((8, 9), (15, 16)):
+        assert cells[baseline][versus] == "–"
+        base = float(cells[baseline][agreement].split()[0])
+        for c in cells[:baseline] + cells[baseline + 1 :]:
+            point = float(c[versus].replace("−", "-").split()[0])
+            assert point == pytest.approx(float(c[agreement].split()[0]) - base, abs=0.011)
     assert shares[0] == 100.0 and len(set(shares[1:7])) == 1 and len(set(shares[7:])) == 1
     assert 100 > shares[1] > shares[7] > 0  # the refit changes weights, never widths
     # the peer, plain Torch-Pruning at 60 % of the MACs, as it is and with the same fine-tune
@@ -520,7 +533,7 @@ def test_reconstruction_refits_the_convs_that_lost_inputs(
     """The projections after pruned expansions and the conv after the pruned pyramid reproduce
     the unpruned network's outputs far better on frames the refit never saw, by a computation
     here (full maps, not the step's samples); without the refit they do not."""
-    option = ", reconstruct: {frames: 4, held_out: 2, positions: 512}" if reconstruct else ""
+    option = ", reconstruct: {frames: 8, held_out: 2, positions: 512}" if reconstruct else ""
     steps = (
         f"  - remove: {{softmax: argmax, dropout: true}}\n  - prune: {{ratio: 0.5{option}}}\n"
         "  - export: {opset: 17}\n"
@@ -534,7 +547,8 @@ def test_reconstruction_refits_the_convs_that_lost_inputs(
              and m.in_channels < whole[n].in_channels
              and m.out_channels == whole[n].out_channels]  # fmt: skip
     assert len(refit) >= 16  # blocks 1–16's projections and what reads the pruned pyramid
-    held = scan_kamino(tiny_data).split("val")[:2]  # frames neither the refit nor ranking saw
+    data = scan_kamino(tiny_data)
+    held = data.split("val") + data.split("test")  # frames neither the refit nor ranking saw
     _, images, _ = load_frames(held, TINY_INPUT)
     x = torch.from_numpy(normalise_batch(images))
     want, got = _conv_outputs(unpruned, refit, x), _conv_outputs(ctx.model, refit, x)
@@ -545,17 +559,35 @@ def test_reconstruction_refits_the_convs_that_lost_inputs(
         return
     rows = {r["layer"]: r for r in report["reconstruction"]["layers"]}
     assert sorted(rows) == sorted(refit)
-    assert all(r["error_after"] < r["error_before"] for r in rows.values())
+    kept = [n for n in refit if rows[n]["kept"]]
+    undone = [n for n in refit if not rows[n]["kept"]]
+    refitted = ctx.model
+    assert all(
+        rows[n]["error_after"] == rows[n]["error_refit"] < rows[n]["error_before"] for n in kept
+    )
+    assert all(
+        rows[n]["error_after"] == rows[n]["error_before"] <= rows[n]["error_refit"] for n in undone
+    )
+    # at 65×97 the stride-16 maps hold 35 positions a frame: 4 frames give some projections
+    # fewer samples than unknowns, and their refit raised the held-out error
+    assert len(kept) >= 4 and undone, rows
     unrefit = copy.deepcopy(unpruned)  # the same pruning without the refit, for comparison
     ctx.model = unrefit
     STEPS["prune"].apply(STEPS["prune"].config(ratio=0.5), ctx)
+    # an undone layer holds the pruned weights exactly, as the pruning without the refit has them
+    for n in undone:
+        mine, plain_conv = dict(refitted.named_modules())[n], dict(unrefit.named_modules())[n]
+        assert torch.equal(mine.weight, plain_conv.weight)
+        assert (mine.bias is None) == (plain_conv.bias is None)
+        assert mine.bias is None or torch.equal(mine.bias, plain_conv.bias)
     plain = _conv_outputs(unrefit, refit, x)
     errors_plain = {
         n: float(((want[n] - plain[n]) ** 2).sum() / (want[n] ** 2).sum()) for n in refit
     }
-    better = [n for n in refit if errors[n] < errors_plain[n]]
-    assert len(better) == len(refit), (errors, errors_plain)
-    assert np.median(list(errors.values())) < 0.5 * np.median(list(errors_plain.values()))
+    # on frames neither saw, by this computation: each refit kept reproduces its layer better
+    better = [n for n in kept if errors[n] < errors_plain[n]]
+    assert len(better) == len(kept), (errors, errors_plain)
+    assert np.median([errors[n] for n in kept]) < 0.5 * np.median([errors_plain[n] for n in kept])
 
 
 def test_searched_ratios_meet_the_mac_target_and_prune_the_insensitive_group_most(
@@ -879,3 +911,49 @@ def test_the_search_spends_its_mac_budget(tiny_data: Path, tmp_path: Path) -> No
         if lower < ratio
     ]
     assert lowered and all(share(ratios) > 0.6 for ratios in lowered)
+
+
+def test_cutmix_pastes_a_box_of_another_crop_with_its_labels(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import cmsnet_export.train as train_module
+
+    _, images, labels = load_frames(scan_kamino(tiny_data).split("train")[:4], TINY_INPUT)
+    still = {"flip": False, "scale": (1.0, 1.0), "crop": None, "brightness": 0, "contrast": 0}
+    plain_cfg = AugmentConfig.model_validate({**still, "noise": 0})
+    mixed_cfg = plain_cfg.model_copy(update={"cutmix": 1.0})
+    x, y = train_module.augment_batch(images, labels, plain_cfg, np.random.default_rng(5))
+    mx, my = train_module.augment_batch(images, labels, mixed_cfg, np.random.default_rng(5))
+    assert torch.equal(x, torch.from_numpy(normalise_batch(images)).clamp(-1, 1))
+    for i in range(len(x)):
+        # what changed is one box, and in it crop i holds another crop's pixels and labels
+        changed = (mx[i] != x[i]).any(0) | (my[i] != y[i])
+        rows, cols = torch.nonzero(changed.any(1))[:, 0], torch.nonzero(changed.any(0))[:, 0]
+        assert len(rows) and len(cols), i  # every crop mixed at share 1
+        box = (slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1))
+        donors = [
+            j
+            for j in range(len(x))
+            if j != i
+            and torch.equal(mx[i][:, box[0], box[1]], x[j][:, box[0], box[1]])
+            and torch.equal(my[i][box], y[j][box])
+        ]
+        assert donors, i
+        outside = torch.ones_like(changed)
+        outside[box] = False
+        assert torch.equal(mx[i][:, outside], x[i][:, outside])
+        assert torch.equal(my[i][outside], y[i][outside])
+    # through the fine-tune: every training batch is mixed at the recipe's share, the batches
+    # that re-estimate BN are not (their statistics are the unmixed frames')
+    shares: list[float] = []
+    real = train_module.cutmix
+
+    def spy(x, y, share, rng):
+        shares.append(share)
+        return real(x, y, share, rng)
+
+    monkeypatch.setattr(train_module, "cutmix", spy)
+    steps = PRUNED.replace("{steps: 2,", "{steps: 2, cutmix: 0.5, recalibrate_bn: 2,")
+    recipe = write_recipe(tmp_path / "mix.yaml", tiny_checkpoint, tiny_data, steps)
+    main([str(recipe), "--out", str(tmp_path / "out")])
+    assert shares == [0.5, 0.5]

@@ -415,9 +415,9 @@ def test_difference_in_full_against_a_direct_loop() -> None:
         (5, 3, {"confidence": 0.8, "resamples": 300, "seed": 3}, (0.8, 300, 3)),
     ):
         frames, matrices, agree, a = _design(sequences, per, 4)
-        _, other, _, b = _design(sequences, per, 9)
+        _, other, other_agree, b = _design(sequences, per, 9)
         oa = _Oracle(frames, matrices, agree, resamples, seed)
-        ob = _Oracle(frames, other, agree, resamples, seed)
+        ob = _Oracle(frames, other, other_agree, resamples, seed)
         ones = np.ones((1, sequences))
         point = 100 * (oa.miou("artifact", ones)[0] - ob.miou("artifact", ones)[0])
         values = [
@@ -430,8 +430,15 @@ def test_difference_in_full_against_a_direct_loop() -> None:
         values = [x - y for x, y in zip(oa.drop(oa.w), ob.drop(oa.w), strict=True)]
         expected = (point, _percentiles(values, sequences, confidence))
         assert _close(difference(a, b, "miou_drop_pp", **kwargs), expected)
+        point = 100 * float(agree.sum() - other_agree.sum()) / (400 * len(frames))
+        values = [100 * (x - y) for x, y in zip(oa.agreement(), ob.agreement(), strict=True)]
+        expected = (point, _percentiles(values, sequences, confidence))
+        assert point != 0.0 and _close(difference(a, b, "pixel_agreement", **kwargs), expected)
     with pytest.raises(ValueError, match=r"^no paired difference for 'pixel_agreement'$"):
-        difference(a, b, "pixel_agreement")
+        bare = Counts.of(frames, matrices, CLASSES, pixels=[400] * len(frames))
+        difference(bare, b, "pixel_agreement")  # no agreement counts to subtract
+    with pytest.raises(ValueError, match=r"^no paired difference for 'pixels'$"):
+        difference(a, b, "pixels")
     # one unit: a point difference, no interval
     lone = [f for f in frames if f.sequence == "sq000"]
     one = {r: m[:3] for r, m in matrices.items()}

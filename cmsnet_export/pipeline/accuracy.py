@@ -61,13 +61,7 @@ def measure_accuracy(
         keep_predictions=recipe.report.examples,
     )
     ref, art = results["reference"], results["artifact"]
-    counts = Counts.of(
-        eval_frames,
-        {"reference": ref.frame_matrices, "artifact": art.frame_matrices},
-        ctx.class_names,
-        pixels=[lb.size for lb in eval_labels[: len(eval_frames)]],
-        agree=art.frame_agreement,
-    )
+    counts = Counts.paired(ref, art, ctx.class_names)
     iv = recipe.report.intervals
     report["accuracy"] = {
         "reference": ref.to_dict(),
