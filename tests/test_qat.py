@@ -359,10 +359,20 @@ def _rounded_convs(folder: Path, per_channel: bool) -> tuple[dict[str, _Rounded]
             attrs={a.name: helper.get_attribute_value(a) for a in conv.attribute},
             adaround=(q * s).astype(np.float32),
             nearest=(nearest * s).astype(np.float32),
-            bias=floats[original.input[2]].copy() if len(original.input) > 2 else None,
+            bias=_file_bias(conv, producer, inits),
             moved=int((q != nearest).sum()),
         )
     return out, nearest_file
+
+
+def _file_bias(conv: onnx.NodeProto, producer: dict, inits: dict) -> np.ndarray | None:
+    """The bias the int8 file adds: its int32 values × their scale, as DequantizeLinear reads
+    them (the float graph's bias is not on that grid)."""
+    if len(conv.input) < 3 or not conv.input[2]:
+        return None
+    dq = producer[conv.input[2]]
+    assert dq.op_type == "DequantizeLinear" and inits[dq.input[0]].dtype == np.int32, conv.name
+    return (inits[dq.input[0]].astype(np.float64) * inits[dq.input[1]]).astype(np.float32)
 
 
 def _conv(x: np.ndarray, weight: np.ndarray, bias: np.ndarray | None, attrs: dict) -> np.ndarray:

@@ -292,14 +292,18 @@ class QdqNetwork(nn.Module):
         return self.weights[self._key(name)]
 
     def conv_bias(self, node_name: str) -> torch.Tensor | None:
-        """The float bias conv ``node_name`` adds (None without one)."""
+        """The bias conv ``node_name`` adds as the int8 graph computes it (None without one): on
+        the int32 grid where the graph stores it so (the onnxruntime preset), float where the
+        target folds float biases (tensorrt). AdaRound fits each layer's rounding against the
+        output the file will compute, so it must add the bias the file holds."""
         node = self.conv_nodes[node_name]
         if len(node.inputs) < 3 or not node.inputs[2]:
             return None
         name = node.inputs[2]
-        if name in self._bias_of:
-            return self.biases[self._key(self._bias_of[name])]
-        return torch.as_tensor(self._value(name, {}))
+        if name not in self._bias_of:
+            return torch.as_tensor(self._value(name, {}))
+        bias = self.biases[self._key(self._bias_of[name])]
+        return self._int32_bias(node_name, bias) if node_name in self._bias_input else bias
 
     def trained(self) -> dict[str, np.ndarray]:
         """The float weights and biases as trained: what goes back into the float graph."""
