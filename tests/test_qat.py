@@ -443,3 +443,31 @@ def test_adaround_and_qat_together_are_refused(setup, capsys: pytest.CaptureFixt
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "both.yaml" in err and "adaround and qat" in err and "Traceback" not in err
+
+
+def test_adaround_fits_each_layer_with_the_bias_the_file_adds(adaround_run) -> None:
+    """The bias each layer's rounding is fitted with (``QdqNetwork.conv_bias``) is the file's:
+    its int32 values × their scale, not the float graph's bias half a step away."""
+    from cmsnet_export.quantization.qdq_torch import QdqNetwork
+    from cmsnet_export.quantization.weights import WeightGrid
+
+    folder, _, per_channel = adaround_run
+    int8 = onnx.load(str(folder / "model.int8.onnx"))
+    fp32 = onnx.load(str(folder / "model.onnx"))
+    weights = {i.name: numpy_helper.to_array(i) for i in fp32.graph.initializer}
+    student = QdqNetwork(int8, weights, WeightGrid(7, True, per_channel), QUARTER)
+    inits = {i.name: numpy_helper.to_array(i) for i in int8.graph.initializer}
+    producer = {o: n for n in int8.graph.node for o in n.output}
+    nodes = {n.name: n for n in int8.graph.node}
+    checked = 0
+    for name in student.conv_nodes:
+        want = _file_bias(nodes[name], producer, inits)
+        if want is None:
+            continue
+        step = inits[producer[nodes[name].input[2]].input[1]]  # the int32 grid's step
+        got = student.conv_bias(name)
+        assert got is not None, name
+        off = np.abs(got.detach().numpy().astype(np.float64) - want) / step
+        assert off.max() < 1e-3, (name, off.max())
+        checked += 1
+    assert checked > 30
