@@ -19,7 +19,6 @@ import argparse
 from pathlib import Path
 
 from cmsnet_export.log_setup import quiet_onnxruntime
-from cmsnet_export.metrics import miou_drop_pp
 from cmsnet_export.report.format import pct_interval, pp_interval
 from cmsnet_export.variants import RecipeVariants, row_figures
 
@@ -55,15 +54,14 @@ def main() -> None:
         first = next(iter(files))
         for split in args.splits.split(","):
             scored = v.score(files, split, args.threads)
-            reference = scored["reference"]
             for name in files:
-                result, f = scored[name], row_figures(scored, name, v.base.class_names, first)
+                f = row_figures(scored, name, v.base.class_names, first)
                 versus = "–" if f.versus_baseline is None else pp_interval(*f.versus_baseline)
                 print(
-                    f"| {name} | {split} | {reference.frames} | "
+                    f"| {name} | {split} | {scored['reference'].frames} | "
                     f"{pct_interval(f.agreement, f.agreement_interval)} | "
-                    f"{pp_interval(miou_drop_pp(reference.overall.miou, result.overall.miou), f.drop_interval)} | "
-                    f"{pp_interval(miou_drop_pp(reference.overall.miou_headline, result.overall.miou_headline), f.headline_interval)} | "
+                    f"{pp_interval(f.drop, f.drop_interval)} | "
+                    f"{pp_interval(f.headline_drop, f.headline_interval)} | "
                     f"{f.worst_condition} {pp_interval(f.worst_drop, f.worst_interval)} | {versus} |"
                 )
         print("\n(brackets: 90 % intervals, paired bootstrap over the split's sequences)")

@@ -31,7 +31,6 @@ import torch_pruning as tp
 from pydantic import ValidationError
 
 from cmsnet_export.log_setup import quiet_onnxruntime
-from cmsnet_export.metrics import miou_drop_pp
 from cmsnet_export.models.cmsnet import CMSNet
 from cmsnet_export.models.counting import count_macs
 from cmsnet_export.onnx_graph import conv_macs
@@ -270,7 +269,6 @@ def _print_table(
     it: trials from the same pruned weights a tenth of a point apart are told from noise by that
     difference, not by their overlapping intervals.
     """
-    ref, ref_chosen = results["reference"].overall, chosen_on["reference"].overall
     full_macs = conv_macs(variants["unpruned"])
     names = v.base.class_names
     # the row the others are paired with: the first fine-tune (the --finetunes trials' own
@@ -288,7 +286,7 @@ def _print_table(
     points = []
     for name, path in variants.items():
         s, row, macs = results[name].overall, rows[name], conv_macs(path)
-        c, chosen = chosen_on[name], row_figures(chosen_on, name, names, baseline)
+        chosen = row_figures(chosen_on, name, names, baseline)
         read = row_figures(results, name, names, baseline)
         ms = timed[name]["mean_ms"]
         distilled = row["distill"]
@@ -299,11 +297,9 @@ def _print_table(
             f"{row.get('steps', '–')} | {row.get('kl', '–')} | {macs / 1e9:.2f} | "
             f"{100 * macs / full_macs:.1f} | "
             f"{pct_interval(chosen.agreement, chosen.agreement_interval)} | "
-            f"{_versus(chosen)} | "
-            f"{pp_interval(miou_drop_pp(ref_chosen.miou_headline, c.overall.miou_headline), chosen.headline_interval)} | "
-            f"{100 * (s.miou or 0):.2f} | "
-            f"{pp_interval(miou_drop_pp(ref.miou, s.miou), read.drop_interval)} | "
-            f"{pp_interval(miou_drop_pp(ref.miou_headline, s.miou_headline), read.headline_interval)} | "
+            f"{_versus(chosen)} | {pp_interval(chosen.headline_drop, chosen.headline_interval)} | "
+            f"{100 * (s.miou or 0):.2f} | {pp_interval(read.drop, read.drop_interval)} | "
+            f"{pp_interval(read.headline_drop, read.headline_interval)} | "
             f"{read.worst_condition} {pp_interval(read.worst_drop, read.worst_interval)} | "
             f"{pct_interval(read.agreement, read.agreement_interval)} | {_versus(read)} | "
             f"{ms:.1f} | {timed['reference']['mean_ms'] / ms:.2f} | {minutes} |"

@@ -45,7 +45,6 @@ from cmsnet_export.describe import conv_precisions
 from cmsnet_export.errors import RecipeError
 from cmsnet_export.latency import time_predictors
 from cmsnet_export.log_setup import quiet_onnxruntime
-from cmsnet_export.metrics import miou_drop_pp
 from cmsnet_export.quantization import FrameReader, select_calibration_frames
 from cmsnet_export.quantization.config import QuantizeConfig
 from cmsnet_export.quantization.exactness import check_int8_exactness
@@ -362,7 +361,7 @@ def _score(
     for key in built:
         f = row_figures(results, key, class_names, baseline=first, reference="fp32")
         out[key] = {
-            "miou_drop_pp": miou_drop_pp(results["fp32"].overall.miou, results[key].overall.miou),
+            "miou_drop_pp": f.drop,
             "miou_drop_pp_interval": f.drop_interval,
             "worst_condition": f.worst_condition,
             "worst_drop_pp": f.worst_drop,

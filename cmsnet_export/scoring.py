@@ -90,9 +90,9 @@ def evaluate(
                 if i < keep_predictions:
                     kept[n].append(pred.astype(np.uint8))
             bar.advance(task)
-    pixels = max(1, int(labels[: len(frames)].size))
     tags = sorted({t for f in frames for t in f.tags})
     frame_pixels = np.array([lb.size for lb in labels[: len(frames)]], dtype=np.int64)
+    pixels = max(1, int(frame_pixels.sum()))
     masks = {t: np.array([t in f.tags for f in frames]) for t in tags}
     return {
         n: Evaluation(

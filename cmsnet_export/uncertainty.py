@@ -126,6 +126,10 @@ class Counts:
     ) -> Counts:
         """The pair as :func:`~cmsnet_export.scoring.evaluate` scored them together, the
         reference first (so ``artifact``'s per-frame agreement is with it)."""
+        if not np.array_equal(reference.frame_agreement, reference.frame_pixels):
+            # agreement is counted with the first predictor scored: with any other the
+            # counts would pair the artefact with a third network, silently
+            raise ValueError("the reference was not the first predictor evaluate scored")
         return cls.of(
             artifact.scored_frames,
             {"reference": reference.frame_matrices, "artifact": artifact.frame_matrices},

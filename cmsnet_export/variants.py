@@ -22,6 +22,7 @@ import numpy as np
 
 from .data.kamino import Frame
 from .latency import time_interleaved
+from .metrics import miou_drop_pp
 from .models.cmsnet import CMSNet
 from .pipeline.build import build_context
 from .recipe import Recipe, load_recipe
@@ -51,11 +52,13 @@ class RowFigures:
 
     agreement: float  # 0–1
     agreement_interval: Interval | None
+    drop: float | None
+    drop_interval: Interval | None
+    headline_drop: float | None
+    headline_interval: Interval | None
     worst_condition: str
     worst_drop: float
     worst_interval: Interval | None
-    headline_interval: Interval | None
-    drop_interval: Interval | None
     #: (point, interval) of the row's pixel agreement minus the baseline row's, pp
     versus_baseline: tuple[float, Interval | None] | None
 
@@ -71,21 +74,24 @@ def row_figures(
     sequences): two rows one run apart differ by noise a point estimate does not show. With a
     ``baseline`` row, also ``name`` minus it in pixel agreement, resampled together: whether a
     change bought anything is that difference's interval, not two overlapping ones."""
-    counts = Counts.paired(scored[reference], scored[name], class_names)
+    ref, row = scored[reference], scored[name]
+    counts = Counts.paired(ref, row, class_names)
     intervals = paired_intervals(counts)
-    condition, drop = worst_condition(scored[reference], scored[name])
+    condition, drop = worst_condition(ref, row)
     versus = None
     if baseline is not None and baseline != name:
         other = Counts.paired(scored[reference], scored[baseline], class_names)
         versus = difference(counts, other, "pixel_agreement")
     return RowFigures(
-        agreement=scored[name].agreement or 0.0,
+        agreement=row.agreement or 0.0,
         agreement_interval=intervals["pixel_agreement"],
+        drop=miou_drop_pp(ref.overall.miou, row.overall.miou),
+        drop_interval=intervals["miou_drop_pp"],
+        headline_drop=miou_drop_pp(ref.overall.miou_headline, row.overall.miou_headline),
+        headline_interval=intervals["miou_headline_drop_pp"],
         worst_condition=condition,
         worst_drop=drop,
         worst_interval=intervals["per_condition_drop_pp"].get(condition),
-        headline_interval=intervals["miou_headline_drop_pp"],
-        drop_interval=intervals["miou_drop_pp"],
         versus_baseline=versus,
     )
 

@@ -546,3 +546,34 @@ def test_interval_bounds_half_defined_and_ties_at_zero() -> None:
     assert contains_zero((0.0, 1.0)) and contains_zero((-1.0, 0.0)) and contains_zero((-1, 1))
     assert not contains_zero((1e-12, 1.0)) and not contains_zero((-1.0, -1e-12))
     assert not contains_zero(None)
+
+
+def test_a_pair_is_counted_only_with_the_reference_scored_first() -> None:
+    """``Counts.paired`` reads the artefact's agreement, which evaluate counts with the first
+    predictor: with the reference second, the counts would pair the artefact with itself."""
+    from cmsnet_export.scoring import evaluate
+
+    frames = _frames(6, 2)
+    rng = np.random.default_rng(0)
+    labels = rng.integers(0, len(CLASSES), (len(frames), 8, 8)).astype(np.uint8)
+    noisy = np.where(rng.random(labels.shape) < 0.3, 0, labels)
+    # each image holds its own index, so a predictor knows which frame it is shown
+    images = np.broadcast_to(
+        np.arange(len(frames), dtype=np.uint8)[:, None, None, None], (len(frames), 8, 8, 3)
+    )
+
+    def truth(x: np.ndarray) -> np.ndarray:
+        return labels[int(x[0, 0, 0, 0])][None]
+
+    def flipped(x: np.ndarray) -> np.ndarray:
+        return noisy[int(x[0, 0, 0, 0])][None]
+
+    scored = evaluate(
+        {"reference": truth, "artifact": flipped}, frames, images, labels, CLASSES, progress=False
+    )
+    counts = Counts.paired(scored["reference"], scored["artifact"], CLASSES)
+    want = float((noisy == labels).mean())
+    assert 0.6 < want < 0.9
+    assert counts.agreement(np.ones((1, len(counts.units))))[0] == pytest.approx(want)
+    with pytest.raises(ValueError, match="not the first predictor"):
+        Counts.paired(scored["artifact"], scored["reference"], CLASSES)
