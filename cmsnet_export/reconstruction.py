@@ -147,11 +147,10 @@ def reconstruct(
     pruned: nn.Module,
     unpruned: UnprunedOutputs,
     log: Callable[[str], None] = lambda _: None,
-    measure: bool = True,
 ) -> list[dict[str, Any]]:
-    """Refit every conv of ``pruned`` that lost input channels (in place); returns each layer's
-    held-out relative error before and after (``measure=False``: no held-out pass, and no
-    errors, for a search that only scores the result)."""
+    """Refit every conv of ``pruned`` that lost input channels (in place), keeping a refit only
+    where it lowers the error on the held-out frames; returns each layer's held-out relative
+    error before and after."""
     pruned.eval()
     config, fit, held_out = unpruned.config, unpruned.batches["fit"], unpruned.batches["held_out"]
     rows = []
@@ -161,10 +160,9 @@ def reconstruct(
         # the pruned inputs change with every earlier refit, so they are captured per layer
         x = _capture(pruned, [name], fit, "input", config)[name].double()
         y = unpruned.get([name], "fit")[name].double()
-        if measure:
-            x_held = _capture(pruned, [name], held_out, "input", config)[name].double()
-            y_held = unpruned.get([name], "held_out")[name].double()
-            before = _relative_error(conv, x_held, y_held)
+        x_held = _capture(pruned, [name], held_out, "input", config)[name].double()
+        y_held = unpruned.get([name], "held_out")[name].double()
+        before = _relative_error(conv, x_held, y_held)
         design = torch.cat([x, torch.ones(len(x), 1, dtype=x.dtype)], dim=1)
         gram = design.T @ design
         ridge = RIDGE * gram.diagonal().mean() * torch.eye(len(gram), dtype=gram.dtype)
@@ -178,33 +176,31 @@ def reconstruct(
                 conv.bias = nn.Parameter(bias.to(conv.weight.dtype))
             else:
                 conv.bias.copy_(bias.to(conv.bias.dtype))
-        if measure:
-            refit = _relative_error(conv, x_held, y_held)
-            kept = refit < before
-            if not kept:  # the held-out frames say the fit learnt its samples, not the layer
-                with torch.no_grad():
-                    conv.weight.copy_(pruned_weight)
-                    if pruned_bias is None:
-                        conv.bias = None
-                    else:
-                        conv.bias.copy_(pruned_bias)
-            rows.append(
-                {
-                    "layer": name,
-                    "error_before": before,
-                    "error_refit": refit,
-                    "kept": kept,
-                    # the layer as the step leaves it
-                    "error_after": refit if kept else before,
-                }
+        refit = _relative_error(conv, x_held, y_held)
+        kept = refit < before
+        if not kept:  # the held-out frames say the fit learnt its samples, not the layer
+            with torch.no_grad():
+                conv.weight.copy_(pruned_weight)
+                if pruned_bias is None:
+                    conv.bias = None
+                else:
+                    conv.bias.copy_(pruned_bias)
+        rows.append(
+            {
+                "layer": name,
+                "error_before": before,
+                "error_refit": refit,
+                "kept": kept,
+                # the layer as the step leaves it
+                "error_after": refit if kept else before,
+            }
+        )
+        log(
+            f"prune: refit {name}: held-out relative error {before:.4f} → {refit:.4f}"
+            + (
+                ""
+                if kept
+                else f", worse: undone ({len(x)} samples for {design.shape[1]} unknowns per output)"
             )
-            log(
-                f"prune: refit {name}: held-out relative error {before:.4f} → {refit:.4f}"
-                + (
-                    ""
-                    if kept
-                    else f", worse: undone ({len(x)} samples for {design.shape[1]} "
-                    "unknowns per output)"
-                )
-            )
+        )
     return rows

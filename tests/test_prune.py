@@ -14,6 +14,7 @@ import onnx
 import onnxruntime as ort
 import pytest
 import torch
+import yaml
 from conftest import TINY_INPUT, shipped_cm3_at, write_recipe
 from onnx import numpy_helper
 
@@ -699,9 +700,42 @@ def test_the_search_refits_its_candidates_on_refit_frames_and_the_result_on_all(
     inputs = [n for what, n in captured if what == "input"]
     layers = len(checks["reconstruction"]["layers"])
     final = inputs.index(4)  # the first pass of the final refit: four fit frames, one held out
-    assert set(inputs[:final]) == {2} and len(inputs[:final]) >= 18  # every candidate
+    searched = inputs[:final]  # every candidate: its fit frames, and the held-out check's one
+    assert searched.count(2) == searched.count(1) >= 18 and set(searched) == {1, 2}
     assert sorted(inputs[final:]) == [1] * layers + [4] * layers
     assert len(checks["reconstruction"]["frames"]) == 4
+
+
+def test_the_search_scores_each_candidate_as_the_step_would_ship_it(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    """A candidate's sensitivity is the KL, computed here, of the network the step itself makes
+    with that group's ratio, harmful refits undone. Block 12 halved leaves its projection 289
+    unknowns per output for 8 × 35 stride-16 samples, so its refit overfits and is undone: a
+    search that kept it would score a network the step never ships."""
+    reconstruct = "{frames: 8, held_out: 2, positions: 512}"
+    steps = (
+        "  - remove: {softmax: argmax}\n"
+        f"  - prune: {{macs: 0.9, reconstruct: {reconstruct}, "
+        "search: {ratios: [0.5], frames: 1}}\n  - export: {opset: 17}\n"
+    )
+    ctx, prune = _remove_then_prune(tiny_checkpoint, tiny_data, tmp_path, steps)
+    unpruned = copy.deepcopy(ctx.model)
+    search = prune()["search"]
+    ctx.model = alone = copy.deepcopy(unpruned)
+    config = STEPS["prune"].config.model_validate(
+        {"ratio": {"blocks.12": 0.5}, "reconstruct": yaml.safe_load(reconstruct)}
+    )
+    rows = STEPS["prune"].apply(config, ctx).checks["reconstruction"]["layers"]
+    assert [r["layer"] for r in rows if not r["kept"]] == ["backbone.blocks.12.conv.2.0"]
+    val = {f.rel: f for f in scan_kamino(tiny_data).split("val")}
+    _, images, _ = load_frames([val[rel] for rel in search["frames"]], TINY_INPUT)
+    x = torch.from_numpy(normalise_batch(images))
+    with torch.inference_mode():
+        p = torch.log_softmax(unpruned.logits(x), dim=1)
+        q = torch.log_softmax(alone.logits(x), dim=1)
+    kl = float((p.exp() * (p - q)).sum(dim=1).mean())
+    assert search["sensitivity"]["blocks.12"]["0.5"] == pytest.approx(kl, rel=1e-4)
 
 
 def test_a_search_on_the_eval_split_or_past_its_reach_is_refused(

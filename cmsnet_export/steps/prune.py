@@ -297,12 +297,16 @@ def _search(
     outputs = refit.outputs if refit is not None else None
     if outputs is not None and search.refit_frames is not None:
         fit = spread(outputs.batches["fit"], search.refit_frames)
-        outputs = UnprunedOutputs(outputs.unpruned, fit, [], outputs.config)
+        outputs = UnprunedOutputs(
+            outputs.unpruned, fit, outputs.batches["held_out"], outputs.config
+        )
 
     def prune(candidate: nn.Module, ratios: dict[str, float]) -> None:
         _prune_with(config, ctx, candidate, ratios)
         if outputs is not None:
-            reconstruct(candidate, outputs, measure=False)
+            # the held-out check as the step's own refit makes it: a candidate is scored as
+            # the network the step would ship with those ratios, harmful refits undone
+            reconstruct(candidate, outputs)
 
     assert config.macs is not None
     cost = network_cost(ctx.input_size, ConvTimer() if search.price == "latency" else None)

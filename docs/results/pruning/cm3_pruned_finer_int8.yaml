@@ -1,0 +1,42 @@
+# A trial of 2026-12-24 (eighth session), run as recipes/<name>.yaml (its paths are relative to
+# recipes/); measured against the shipped cm3_pruned_int8 in docs/pruning.md#recovery-finetune.
+# CM3 at half its conv MACs, fully INT8 for the CPU: each group's ratio searched on val, the convs
+# that lost inputs refit by least squares, distilled back towards the unpruned CM3 (logits and block
+# outputs), then quantized as cm3_int8 (the same budget, measured against this pruned network's own
+# FP32 export; the report's reference is still the unpruned PyTorch CM3). Measured:
+# docs/pruning.md#the-pruned-recipes-measured
+name: cm3_pruned_finer_int8
+target: onnxruntime-cpu
+model:
+  checkpoint: ../artifacts/checkpoints/cm3.safetensors
+  arrangement: CM3
+data:
+  root: null            # a Kamino root, or null for the built-in generated sample (said loudly)
+  eval_split: test
+steps:
+  - remove: {softmax: argmax, dropout: true}
+  # half the conv MACs, each group's ratio searched on val, the convs that lost inputs refit by
+  # least squares: docs/pruning.md#how-much-to-prune-where-searched-prunemacs
+  - prune: {macs: 0.5, importance: l1, round_to: 8, reconstruct: {}, search: {ratios: [0.125, 0.25, 0.375, 0.5, 0.625, 0.75], frames: 8, split: val}}
+  - finetune:
+      cpu_minutes: 20     # the budget is what it costs: docs/pruning.md#recovery-finetune
+      lr: 0.01            # with the warm-up and clipping: docs/pruning.md#the-learning-rate
+      warmup_steps: 60
+      max_grad_norm: 1.0
+      targets: distill
+      temperature: 2.0
+      features: 1.0       # feature distillation at the 17 block outputs
+      frames: {split: train, generated: 400}   # the unpruned network labels every frame
+      val: {split: val, count: 8}   # KL to the unpruned network per epoch; the closest epoch is kept
+      keep_best: true
+  - fuse_bn: {}
+  - export: {opset: 17, simplify: true, dynamic_batch: true}
+  - quantize:
+      calibration: {frames: 32, split: train, stratify: condition, method: mse, seed: 0}
+      per_channel: true
+      bias_correction: true
+      target: onnxruntime
+      accuracy: {split: val, max_miou_drop: 0.3, max_condition_drop: 1.5, min_pixel_agreement: 0.99, max_excluded: 60, batch: 6}
+report:
+  # as cm3_int8: docs/timing.md#when-timing-stops
+  latency: {iterations: 200, stop: {ci: 0.95, rel_halfwidth: 0.03, min_runs: 50}, warmup: 20, batches: [1], threads: 2}
