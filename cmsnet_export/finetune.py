@@ -125,6 +125,14 @@ class FinetuneOptions(BaseModel):
     recalibrate_bn: int = Field(
         0, ge=0, description="batches of train crops that re-estimate BN statistics first (0: off)"
     )
+    precision: Literal["fp32", "bf16", "auto"] = Field(
+        "fp32",
+        description="bf16: the training passes of student and teacher autocast to bfloat16 in "
+        "channels-last layout (weights, optimizer, losses and the val check stay FP32): a step "
+        "costs a third on a CPU with native bf16 (AVX-512 BF16, AMX), so a CPU budget buys "
+        "three times the steps; slower than fp32 where the CPU has none. auto: bf16 where the "
+        "CPU has it, else fp32 (the report says which ran)",
+    )
 
     @model_validator(mode="after")
     def _one_length(self) -> FinetuneOptions:
@@ -221,6 +229,7 @@ class _Run:
     per_epoch: int
     total: int | None  # None: a CPU budget, until its first steps are timed
     resume: _Resume
+    bf16: bool  # the precision asked, resolved on this CPU
 
 
 def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
@@ -235,11 +244,31 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
     try:
         state = _start(run)
         resumed_from = state["step"]
-        diverged, loss = _train(run, state)
+        with _layout(run):
+            diverged, loss = _train(run, state)
     finally:
         torch.set_num_threads(threads)
         ctx.model.eval()
     return _finish(run, state, resumed_from, diverged, loss)
+
+
+@contextmanager
+def _layout(run: _Run) -> Iterator[None]:
+    """Student and teacher in channels-last for bf16 training (oneDNN's fast bf16 convs want
+    it), and back to the standard layout after: export and the steps after it expect that."""
+    if not run.bf16:
+        yield
+        return
+    if not native_bf16():
+        run.ctx.log("warning: finetune.precision bf16 on a CPU without native bf16: slower")
+    models = (run.ctx.model, run.ctx.reference)
+    for model in models:
+        model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    try:
+        yield
+    finally:
+        for model in models:
+            model.to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]
 
 
 def _selected(ctx: StepContext, selection: FrameSelection) -> list[Frame]:
@@ -281,7 +310,13 @@ def _prepare(ctx: StepContext, config: FinetuneOptions) -> _Run:
         per_epoch,
         None if config.cpu_minutes else config.steps or (config.epochs or 1) * per_epoch,
         _Resume(ctx, config, frames),
+        config.precision == "bf16" or (config.precision == "auto" and native_bf16()),
     )
+
+
+def native_bf16() -> bool:
+    """Whether this CPU computes bf16 convs natively (oneDNN's own check: AVX-512 BF16 or AMX)."""
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
 def _start(run: _Run) -> dict[str, Any]:
@@ -325,7 +360,7 @@ def _train(run: _Run, state: dict[str, Any]) -> tuple[int | None, torch.Tensor]:
     clock["epoch"] = clock["wall"]
     loss = torch.zeros(())
     step = probe_from = state["step"]
-    probe_cpu = clock["cpu"]  # epochs reset clock["cpu"]; the probe needs its own start
+    probe_cpu = [clock["cpu"]]  # epochs reset clock["cpu"]; the probe keeps its own starts
     with progress_bar() as bar:
         task = bar.add_task("fine-tuning", total=run.total, completed=step, info="")
         while run.total is None or step < run.total:
@@ -338,7 +373,7 @@ def _train(run: _Run, state: dict[str, Any]) -> tuple[int | None, torch.Tensor]:
                 decay *= min(1.0, (step + 1) / config.warmup_steps)
             for group in run.optimizer.param_groups:
                 group["lr"] = config.lr * decay
-            loss = _loss(config, model, teacher, x, y)
+            loss = _loss(config, model, teacher, x, y, run.bf16)
             if not torch.isfinite(loss):  # every later step would be NaN too: stop here
                 return step + 1, loss
             run.optimizer.zero_grad(set_to_none=True)
@@ -348,31 +383,41 @@ def _train(run: _Run, state: dict[str, Any]) -> tuple[int | None, torch.Tensor]:
             run.optimizer.step()
             step += 1
             bar.update(task, advance=1, info=f"loss {loss.item():.4f}")
-            if run.total is None and step == probe_from + BUDGET_PROBE_STEPS:
-                spent = time.process_time() - probe_cpu
-                run.total = state["total"] = max(step, _budget_steps(run, spent))
+            if run.total is None and step == probe_from + BUDGET_WARMUP_STEPS:
+                probe_cpu.append(time.process_time())
+            if run.total is None and step == probe_from + BUDGET_WARMUP_STEPS + BUDGET_PROBE_STEPS:
+                now = time.process_time()
+                per_step = (now - probe_cpu[1]) / BUDGET_PROBE_STEPS
+                warmup_extra = probe_cpu[1] - probe_cpu[0] - BUDGET_WARMUP_STEPS * per_step
+                run.total = state["total"] = max(step, _budget_steps(run, per_step, warmup_extra))
                 bar.update(task, total=run.total)
             if step % run.per_epoch == 0 or step == run.total:
                 _end_of_epoch(run, state, step, loss, clock)
     return None, loss
 
 
-#: steps timed to turn a CPU budget into a step count (trained at the starting rate)
+#: steps a CPU budget runs before timing any: the first ones pay for creating oneDNN's kernels
+#: (a bf16 step the most), a one-off cost a per-step figure must not multiply
+BUDGET_WARMUP_STEPS = 2
+#: steps then timed to turn a CPU budget into a step count (trained at the starting rate)
 BUDGET_PROBE_STEPS = 3
 
 
-def _budget_steps(run: _Run, probe_cpu: float) -> int:
-    """The steps ``cpu_minutes`` buys at the probe's CPU seconds per step, less what measuring
-    val after each epoch costs (an epoch's share of it, estimated as one step per val frame)."""
+def _budget_steps(run: _Run, per_step: float, warmup_extra: float) -> int:
+    """The steps ``cpu_minutes`` buys at the probe's CPU seconds per step, less the warm-up
+    steps' one-off extra and what measuring val after each epoch costs (an epoch's share of it,
+    estimated as one step per val frame)."""
     assert run.config.cpu_minutes is not None
-    per_step = max(probe_cpu / BUDGET_PROBE_STEPS, 1e-6)
+    per_step = max(per_step, 1e-6)
     val_count = 0 if run.val_images is None else len(run.val_images)
     per_epoch_cpu = per_step * (run.per_epoch + val_count)
-    epochs = run.config.cpu_minutes * 60 / per_epoch_cpu
-    steps = max(BUDGET_PROBE_STEPS, int(epochs * run.per_epoch))
+    epochs = max(0.0, run.config.cpu_minutes * 60 - max(0.0, warmup_extra)) / per_epoch_cpu
+    first = BUDGET_WARMUP_STEPS + BUDGET_PROBE_STEPS
+    steps = max(first, int(epochs * run.per_epoch))
     run.ctx.log(
         f"fine-tune: {run.config.cpu_minutes:g} CPU min buys {steps} steps "
-        f"({per_step:.2f} CPU s each, measured on the first {BUDGET_PROBE_STEPS})"
+        f"({per_step:.2f} CPU s each, measured on steps {BUDGET_WARMUP_STEPS + 1}–{first}; "
+        f"the first {BUDGET_WARMUP_STEPS} cost {max(0.0, warmup_extra):.1f} CPU s more)"
     )
     return steps
 
@@ -430,6 +475,7 @@ def _finish(
         "split": config.frames.split,
         "steps": run.total,
         "cpu_minutes_budget": config.cpu_minutes,
+        "precision": "bf16" if run.bf16 else "fp32",
         "resumed_from_step": resumed_from,
         "diverged_at_step": diverged,
         "targets": config.targets,
@@ -480,19 +526,27 @@ def recalibrate_batchnorm(
 
 
 def _loss(
-    config: FinetuneOptions, model: CMSNet, teacher: CMSNet, x: torch.Tensor, y: torch.Tensor
+    config: FinetuneOptions,
+    model: CMSNet,
+    teacher: CMSNet,
+    x: torch.Tensor,
+    y: torch.Tensor,
+    bf16: bool = False,
 ) -> torch.Tensor:
     """Distillation (KL to the teacher's softened logits, optionally mixed with the labels'
-    cross-entropy by ``alpha``), or the labels alone."""
+    cross-entropy by ``alpha``), or the labels alone; the passes in bf16 if asked."""
     # BN frozen (eval mode): batch statistics of a few crops are noisier than the
     # checkpoint's running ones, and train-mode BN drifted a tiny net away from its teacher
     model.eval()
-    with _block_outputs(model, config.features > 0) as mine:
-        student = model.logits(x)
+    if bf16:
+        x = x.contiguous(memory_format=torch.channels_last)
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16)
+    with autocast, _block_outputs(model, config.features > 0) as mine:
+        student = model.logits(x).float()
     if config.targets != "distill":
         return _label_loss(student, y)
-    with torch.no_grad(), _block_outputs(teacher, config.features > 0) as theirs:
-        target = _logits(teacher, x, student.shape[-2:])
+    with torch.no_grad(), autocast, _block_outputs(teacher, config.features > 0) as theirs:
+        target = _logits(teacher, x, student.shape[-2:]).float()
     loss = (1 - config.alpha) * kl_to_teacher(student, target, config.temperature)
     if config.alpha:
         loss = loss + config.alpha * _label_loss(student, y)
@@ -522,7 +576,7 @@ def feature_loss(student: list[torch.Tensor], teacher: list[torch.Tensor]) -> to
         raise CmsnetError(
             "finetune.features: no block output of the student has the teacher's shape"
         )
-    terms = [F.mse_loss(s, t) / t.var().clamp(min=1e-8) for s, t in pairs]
+    terms = [F.mse_loss(s.float(), t.float()) / t.float().var().clamp(min=1e-8) for s, t in pairs]
     return torch.stack(terms).mean()
 
 

@@ -23,6 +23,8 @@ steps:
       targets: distill
       temperature: 2.0
       features: 1.0       # feature distillation at the 17 block outputs
+      cutmix: 1.0         # the teacher labels crops with another crop's box pasted in
+      precision: auto     # bf16 training passes where the CPU has native bf16, else fp32
       frames: {split: train, generated: 400}   # the unpruned network labels every frame
       val: {split: val, count: 8}   # KL to the unpruned network per epoch; the closest epoch is kept
       keep_best: true

@@ -760,42 +760,43 @@ def test_a_search_on_the_eval_split_or_past_its_reach_is_refused(
 def test_a_cpu_minute_budget_sets_the_steps_and_resumes_to_the_same_artefact(
     tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Each optimizer step costs 0.5 s of a fake CPU clock (1 s after the interruption): the budget buys the steps it pays
-    for (counted here, their CPU within the budget; twice the budget, about twice the steps),
-    and a run interrupted mid-way resumes with the step count its first steps measured, ending
-    as the uninterrupted run did."""
+    """Each optimizer step costs 0.5 s of a fake CPU clock (1 s after the interruption), the
+    first two 4 s more (kernels created): the budget buys the steps it pays for at 0.5 s, less
+    the 8 s and the val share (counted here, their CPU within the budget; twice the budget,
+    about twice the steps), and a run interrupted mid-way resumes with the step count its first
+    steps measured, ending as the uninterrupted run did."""
     import time
 
     cpu, taken, cost = [0.0], [], [0.5]
     real_step = torch.optim.SGD.step
 
     def costly(self, *args, **kwargs):
-        cpu[0] += cost[0]
+        cpu[0] += cost[0] + (4.0 if len(taken) < 2 else 0.0)
         taken.append(1)
         return real_step(self, *args, **kwargs)
 
     monkeypatch.setattr(time, "process_time", lambda: cpu[0])
     monkeypatch.setattr(torch.optim.SGD, "step", costly)
     out, runs = tmp_path / "out", {}
-    for name, minutes in (("small", 0.1), ("large", 0.2)):
+    for name, minutes in (("small", 0.3), ("large", 0.6)):
         steps = PRUNED.replace("{steps: 2,", f"{{cpu_minutes: {minutes},")
         main([str(write_recipe(tmp_path / f"{name}.yaml", tiny_checkpoint, tiny_data, steps)),
               "--out", str(out)])  # fmt: skip
         report = json.loads((out / name / "report.json").read_text())
         runs[name] = next(s for s in report["steps"] if s["name"] == "finetune")["checks"]
         assert runs[name]["steps"] == len(taken) and runs[name]["cpu_minutes_budget"] == minutes
-        assert 0.5 * len(taken) <= minutes * 60
+        assert 0.5 * len(taken) + 8.0 <= minutes * 60
+        per_epoch, val = math.ceil(runs[name]["frames"] / 2), len(runs[name]["val_frames"])
+        assert len(taken) == int((minutes * 60 - 8.0) / (0.5 * (per_epoch + val)) * per_epoch)
         taken.clear()
-    assert runs["large"]["steps"] > 1.6 * runs["small"]["steps"]
-
-    per_epoch = math.ceil(runs["large"]["frames"] / 2)
+    assert runs["large"]["steps"] > 2 * runs["small"]["steps"]  # (36 − 8) s against (18 − 8)
 
     def interrupted(self, *args, **kwargs):  # Ctrl-C in the second epoch
         if len(taken) == per_epoch + 2:
             raise KeyboardInterrupt
         return costly(self, *args, **kwargs)
 
-    steps = PRUNED.replace("{steps: 2,", "{cpu_minutes: 0.2,")
+    steps = PRUNED.replace("{steps: 2,", "{cpu_minutes: 0.6,")
     recipe = write_recipe(tmp_path / "killed.yaml", tiny_checkpoint, tiny_data, steps)
     monkeypatch.setattr(torch.optim.SGD, "step", interrupted)
     with pytest.raises(SystemExit):
@@ -840,6 +841,61 @@ def test_warmup_scales_the_first_step_and_clipping_bounds_it(
     assert np.dot(plain, warm) / np.linalg.norm(plain) / np.linalg.norm(warm) > 0.9999
     assert np.linalg.norm(warm) == pytest.approx(np.linalg.norm(plain) / 4, rel=1e-3)
     assert np.linalg.norm(moved(", max_grad_norm: 1.0e-4")) == pytest.approx(5.0 * 1e-4, rel=1e-3)
+
+
+def test_bf16_trains_student_and_teacher_in_bfloat16_and_hands_back_fp32_weights(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``precision: bf16``: every conv of student and teacher computes in bfloat16 while training
+    (seen by hooks of our own), never in the val check; the weights stay FP32, come back in the
+    standard layout and move as the FP32 run's do, to bf16's rounding. ``auto`` is bf16 where the
+    CPU has it natively, else fp32, and the report says which ran. QAT refuses bf16."""
+    import cmsnet_export.finetune as finetune_module
+
+    def tuned(
+        precision: str, runs: str | None = None
+    ) -> tuple[torch.Tensor, dict[str, set[torch.dtype]]]:
+        """The weights' move in 3 steps, and the dtypes the convs computed in meanwhile."""
+        steps = (
+            "  - prune: {ratio: 0.5}\n"
+            "  - finetune: {steps: 3, batch_size: 2, crop: null, val: {split: val, count: 1}, "
+            f"lr: 0.01, precision: {precision}}}\n"
+            "  - export: {}\n"
+        )
+        recipe = write_recipe(tmp_path / "t.yaml", tiny_checkpoint, tiny_data, steps)
+        ctx = build_context(load_recipe(recipe)[0], tmp_path / precision)
+        config = load_recipe(recipe)[0].steps
+        STEPS["prune"].apply(config[0].config, ctx)
+        before = torch.cat([p.detach().flatten() for p in ctx.model.parameters()])
+        seen: dict[str, set[torch.dtype]] = {"student": set(), "teacher": set()}
+        for who, model in (("student", ctx.model), ("teacher", ctx.reference)):
+            for m in model.modules():
+                if isinstance(m, torch.nn.Conv2d):
+                    m.register_forward_hook(lambda _m, _a, out, w=who: seen[w].add(out.dtype))
+        ran = STEPS["finetune"].apply(config[1].config, ctx).checks["precision"]
+        assert ran == (runs or precision)
+        params = list(ctx.model.parameters())
+        assert all(p.dtype == torch.float32 for p in params)
+        assert all(p.is_contiguous() for p in [*params, *ctx.reference.parameters()])
+        return torch.cat([p.detach().flatten() for p in params]) - before, seen
+
+    fp32, fp32_seen = tuned("fp32")
+    bf16, bf16_seen = tuned("bf16")
+    assert fp32_seen == {"student": {torch.float32}, "teacher": {torch.float32}}
+    # the val check before and after the epoch runs in FP32, the 3 training steps in bf16
+    both = {torch.float32, torch.bfloat16}
+    assert bf16_seen == {"student": both, "teacher": both}
+    for native in (False, True):
+        monkeypatch.setattr(finetune_module, "native_bf16", lambda n=native: n)
+        auto, auto_seen = tuned("auto", runs="bf16" if native else "fp32")
+        assert auto_seen == (bf16_seen if native else fp32_seen)
+        assert torch.equal(auto, bf16 if native else fp32)
+    assert not torch.equal(fp32, bf16)
+    assert float(torch.dot(fp32, bf16) / fp32.norm() / bf16.norm()) > 0.9
+    with pytest.raises(ValueError, match="precision: QAT"):
+        from cmsnet_export.quantization.config import QuantizeConfig
+
+        QuantizeConfig.model_validate({"qat": {"precision": "bf16"}})
 
 
 def test_feature_distillation_adds_the_block_outputs_distance(tiny_checkpoint: Path) -> None:

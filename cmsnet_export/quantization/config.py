@@ -161,6 +161,10 @@ class QuantizeConfig(StepConfig):
     def _qat_has_no_batchnorm(cls, value: FinetuneOptions | None) -> FinetuneOptions | None:
         if value is not None and value.recalibrate_bn:
             raise ValueError("recalibrate_bn: the graph quantized has no BatchNorm left (fused)")
+        if value is not None and value.precision != "fp32":
+            raise ValueError(
+                "precision: QAT trains the int8 grid's rounding, which bf16 would blur"
+            )
         return value
 
     @model_validator(mode="after")
