@@ -128,10 +128,10 @@ class FinetuneOptions(BaseModel):
     precision: Literal["fp32", "bf16", "auto"] = Field(
         "fp32",
         description="bf16: the training passes of student and teacher autocast to bfloat16 in "
-        "channels-last layout (weights, optimizer, losses and the val check stay FP32): a step "
-        "costs a third on a CPU with native bf16 (AVX-512 BF16, AMX), so a CPU budget buys "
-        "three times the steps; slower than fp32 where the CPU has none. auto: bf16 where the "
-        "CPU has it, else fp32 (the report says which ran)",
+        "channels-last layout (weights, optimizer, losses and the val check stay FP32): on a "
+        "CPU with native bf16 (AVX-512 BF16, AMX) a step costs less (pruned CM3 on a Zen 5: "
+        "0.45 CPU s against 0.83), so a CPU budget buys more steps; slower than fp32 where the "
+        "CPU has none. auto: bf16 where the CPU has it, else fp32 (the report says which ran)",
     )
 
     @model_validator(mode="after")
@@ -388,7 +388,8 @@ def _train(run: _Run, state: dict[str, Any]) -> tuple[int | None, torch.Tensor]:
             if run.total is None and step == probe_from + BUDGET_WARMUP_STEPS + BUDGET_PROBE_STEPS:
                 now = time.process_time()
                 per_step = (now - probe_cpu[1]) / BUDGET_PROBE_STEPS
-                warmup_extra = probe_cpu[1] - probe_cpu[0] - BUDGET_WARMUP_STEPS * per_step
+                warmup = probe_cpu[1] - probe_cpu[0] - BUDGET_WARMUP_STEPS * per_step
+                warmup_extra = max(0.0, warmup)
                 run.total = state["total"] = max(step, _budget_steps(run, per_step, warmup_extra))
                 bar.update(task, total=run.total)
             if step % run.per_epoch == 0 or step == run.total:
@@ -411,13 +412,13 @@ def _budget_steps(run: _Run, per_step: float, warmup_extra: float) -> int:
     per_step = max(per_step, 1e-6)
     val_count = 0 if run.val_images is None else len(run.val_images)
     per_epoch_cpu = per_step * (run.per_epoch + val_count)
-    epochs = max(0.0, run.config.cpu_minutes * 60 - max(0.0, warmup_extra)) / per_epoch_cpu
+    epochs = max(0.0, run.config.cpu_minutes * 60 - warmup_extra) / per_epoch_cpu
     first = BUDGET_WARMUP_STEPS + BUDGET_PROBE_STEPS
     steps = max(first, int(epochs * run.per_epoch))
     run.ctx.log(
         f"fine-tune: {run.config.cpu_minutes:g} CPU min buys {steps} steps "
         f"({per_step:.2f} CPU s each, measured on steps {BUDGET_WARMUP_STEPS + 1}–{first}; "
-        f"the first {BUDGET_WARMUP_STEPS} cost {max(0.0, warmup_extra):.1f} CPU s more)"
+        f"the first {BUDGET_WARMUP_STEPS} cost {warmup_extra:.1f} CPU s more)"
     )
     return steps
 

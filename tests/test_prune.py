@@ -891,7 +891,9 @@ def test_bf16_trains_student_and_teacher_in_bfloat16_and_hands_back_fp32_weights
         assert auto_seen == (bf16_seen if native else fp32_seen)
         assert torch.equal(auto, bf16 if native else fp32)
     assert not torch.equal(fp32, bf16)
-    assert float(torch.dot(fp32, bf16) / fp32.norm() / bf16.norm()) > 0.9
+    # the same direction and length to bf16's rounding (measured: cosine 0.997, length 0.99)
+    assert float(torch.dot(fp32, bf16) / fp32.norm() / bf16.norm()) > 0.99
+    assert float(bf16.norm() / fp32.norm()) == pytest.approx(1.0, abs=0.05)
     with pytest.raises(ValueError, match="precision: QAT"):
         from cmsnet_export.quantization.config import QuantizeConfig
 
