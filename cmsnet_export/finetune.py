@@ -20,8 +20,8 @@ import math
 import os
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
-from dataclasses import dataclass
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, cast
 
@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch.optim.swa_utils import update_bn
 
+from .bf16_kernels import in_fp32, wrong_bf16_convs
 from .data.kamino import Frame, load_frames, normalise_batch, spread
 from .data.sample import builtin_sample
 from .errors import CmsnetError
@@ -75,7 +76,8 @@ class FinetuneOptions(BaseModel):
         None,
         gt=0,
         description="instead of epochs or steps: a budget of CPU minutes (all threads); the "
-        "step count it buys is measured on the first steps and then fixed",
+        "step count it buys is guessed from steps 3-5, then fixed at the end of the first epoch "
+        "from what that epoch cost",
     )
     lr: float = Field(0.001, gt=0, description="peak rate, poly decay")
     warmup_steps: int = Field(
@@ -131,7 +133,10 @@ class FinetuneOptions(BaseModel):
         "channels-last layout (weights, optimizer, losses and the val check stay FP32): on a "
         "CPU with native bf16 (AVX-512 BF16, AMX) a step costs less (pruned CM3 on a Zen 5: "
         "0.45 CPU s against 0.83), so a CPU budget buys more steps; slower than fp32 where the "
-        "CPU has none. auto: bf16 where the CPU has it, else fp32 (the report says which ran)",
+        "CPU has none. Each conv is first checked against fp32 at its training shape, and those "
+        "this CPU's bf16 kernels get wrong (dilated depthwise convs at OS8 on a Zen 5) compute "
+        "in fp32 (report: bf16_wrong_convs_in_fp32). auto: bf16 where the CPU has it, else fp32 "
+        "(the report says which ran)",
     )
 
     @model_validator(mode="after")
@@ -230,6 +235,7 @@ class _Run:
     total: int | None  # None: a CPU budget, until its first steps are timed
     resume: _Resume
     bf16: bool  # the precision asked, resolved on this CPU
+    fp32_convs: dict[str, list[str]] = field(default_factory=dict)  # in bf16: those kept fp32
 
 
 def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
@@ -244,7 +250,7 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
     try:
         state = _start(run)
         resumed_from = state["step"]
-        with _layout(run):
+        with _bf16_passes(run):
             diverged, loss = _train(run, state)
     finally:
         torch.set_num_threads(threads)
@@ -253,22 +259,41 @@ def finetune(ctx: StepContext, config: FinetuneOptions) -> dict[str, Any]:
 
 
 @contextmanager
-def _layout(run: _Run) -> Iterator[None]:
+def _bf16_passes(run: _Run) -> Iterator[None]:
     """Student and teacher in channels-last for bf16 training (oneDNN's fast bf16 convs want
-    it), and back to the standard layout after: export and the steps after it expect that."""
+    it), the convs this CPU's bf16 kernels get wrong in fp32 (docs: bf16_kernels), and back
+    to the standard layout after: export and the steps after it expect that."""
     if not run.bf16:
         yield
         return
     if not native_bf16():
         run.ctx.log("warning: finetune.precision bf16 on a CPU without native bf16: slower")
-    models = (run.ctx.model, run.ctx.reference)
-    for model in models:
-        model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-    try:
+    roles = {"student": run.ctx.model, "teacher": run.ctx.reference}
+    x = _batch(run, 0)[0].contiguous(memory_format=torch.channels_last)
+    with ExitStack() as stack:
+        for role, model in roles.items():
+            model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+            stack.callback(_contiguous, model)
+            wrong = run.fp32_convs[role] = wrong_bf16_convs(model, x)
+            if wrong:
+                run.ctx.log(
+                    f"fine-tune: {len(wrong)} of the {role}'s convs get wrong bf16 results from "
+                    f"this CPU's kernels at {tuple(x.shape)} and run in fp32: {', '.join(wrong)}"
+                )
+            stack.enter_context(in_fp32(model, wrong))
         yield
-    finally:
-        for model in models:
-            model.to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]
+
+
+def _contiguous(model: CMSNet) -> None:
+    model.to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]
+
+
+def _batch(run: _Run, step: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Step ``step``'s batch, drawn from ``(seed, step)`` so that a resumed run draws the same."""
+    rng = np.random.default_rng([run.ctx.seed, step])
+    size = max(2, min(run.config.batch_size, len(run.images)))
+    idx = rng.choice(len(run.images), size=size, replace=False)
+    return augment_batch(run.images[idx], run.labels[idx], run.augment, rng)
 
 
 def _selected(ctx: StepContext, selection: FrameSelection) -> list[Frame]:
@@ -364,10 +389,7 @@ def _train(run: _Run, state: dict[str, Any]) -> tuple[int | None, torch.Tensor]:
     with progress_bar() as bar:
         task = bar.add_task("fine-tuning", total=run.total, completed=step, info="")
         while run.total is None or step < run.total:
-            rng = np.random.default_rng([ctx.seed, step])
-            size = max(2, min(config.batch_size, len(run.images)))
-            idx = rng.choice(len(run.images), size=size, replace=False)
-            x, y = augment_batch(run.images[idx], run.labels[idx], run.augment, rng)
+            x, y = _batch(run, step)
             decay = (1 - step / run.total) ** 0.9 if run.total else 1.0  # the budget's probe
             if config.warmup_steps:
                 decay *= min(1.0, (step + 1) / config.warmup_steps)
@@ -389,38 +411,58 @@ def _train(run: _Run, state: dict[str, Any]) -> tuple[int | None, torch.Tensor]:
                 now = time.process_time()
                 per_step = (now - probe_cpu[1]) / BUDGET_PROBE_STEPS
                 warmup = probe_cpu[1] - probe_cpu[0] - BUDGET_WARMUP_STEPS * per_step
-                warmup_extra = max(0.0, warmup)
-                run.total = state["total"] = max(step, _budget_steps(run, per_step, warmup_extra))
+                state["warmup_extra"] = max(0.0, warmup)
+                run.total = state["total"] = max(step, _budget_steps(run, per_step, state))
                 bar.update(task, total=run.total)
             if step % run.per_epoch == 0 or step == run.total:
                 _end_of_epoch(run, state, step, loss, clock)
+                bar.update(task, total=run.total)
     return None, loss
 
 
 #: steps a CPU budget runs before timing any: the first ones pay for creating oneDNN's kernels
 #: (a bf16 step the most), a one-off cost a per-step figure must not multiply
 BUDGET_WARMUP_STEPS = 2
-#: steps then timed to turn a CPU budget into a step count (trained at the starting rate)
+#: steps then timed to give a CPU budget a provisional step count (trained at the starting
+#: rate), which the first epoch's own cost then replaces
 BUDGET_PROBE_STEPS = 3
 
 
-def _budget_steps(run: _Run, per_step: float, warmup_extra: float) -> int:
+def _budget_steps(run: _Run, per_step: float, state: dict[str, Any]) -> int:
     """The steps ``cpu_minutes`` buys at the probe's CPU seconds per step, less the warm-up
     steps' one-off extra and what measuring val after each epoch costs (an epoch's share of it,
-    estimated as one step per val frame)."""
+    estimated as one step per val frame): provisional, so that the rate's decay has a length
+    from the start; three steps read one network's cost anywhere from 0.45 to 0.65 CPU s."""
     assert run.config.cpu_minutes is not None
     per_step = max(per_step, 1e-6)
     val_count = 0 if run.val_images is None else len(run.val_images)
     per_epoch_cpu = per_step * (run.per_epoch + val_count)
-    epochs = max(0.0, run.config.cpu_minutes * 60 - warmup_extra) / per_epoch_cpu
+    epochs = max(0.0, run.config.cpu_minutes * 60 - state["warmup_extra"]) / per_epoch_cpu
     first = BUDGET_WARMUP_STEPS + BUDGET_PROBE_STEPS
     steps = max(first, int(epochs * run.per_epoch))
     run.ctx.log(
-        f"fine-tune: {run.config.cpu_minutes:g} CPU min buys {steps} steps "
+        f"fine-tune: {run.config.cpu_minutes:g} CPU min buys {steps} steps for now "
         f"({per_step:.2f} CPU s each, measured on steps {BUDGET_WARMUP_STEPS + 1}–{first}; "
-        f"the first {BUDGET_WARMUP_STEPS} cost {warmup_extra:.1f} CPU s more)"
+        f"the first {BUDGET_WARMUP_STEPS} cost {state['warmup_extra']:.1f} CPU s more)"
     )
+    state["retimed"] = False
     return steps
+
+
+def _retime(run: _Run, state: dict[str, Any], steps_done: int) -> None:
+    """Fix a CPU budget's step count for good at the end of the first epoch after the probe:
+    what is left of the budget at what that epoch cost a step, its val check included and the
+    warm-up's one-off extra not. Fixed from then on and saved, so a resumed run keeps it."""
+    assert run.config.cpu_minutes is not None
+    spent = state["cpu"]
+    per_step = max(spent - state["warmup_extra"], 1e-6) / steps_done
+    more = int(max(0.0, run.config.cpu_minutes * 60 - spent) / per_step)
+    provisional, run.total = run.total, steps_done + more
+    state.update(total=run.total, retimed=True)
+    run.ctx.log(
+        f"fine-tune: re-timed on its first {steps_done} steps: {per_step:.2f} CPU s each with "
+        f"the val check, so {run.total} steps in all (the probe said {provisional})"
+    )
 
 
 def _end_of_epoch(
@@ -447,6 +489,8 @@ def _end_of_epoch(
         final_loss=float(loss.detach()),
     )
     clock["wall"], clock["cpu"] = done, time.process_time()
+    if state.get("retimed") is False:
+        _retime(run, state, steps_done)
     # the last epoch too: a run that fails after the fine-tune (an INT8 budget not met) is
     # rerun with other quantize options, not another fine-tune
     run.resume.save(state)
@@ -477,6 +521,7 @@ def _finish(
         "steps": run.total,
         "cpu_minutes_budget": config.cpu_minutes,
         "precision": "bf16" if run.bf16 else "fp32",
+        "bf16_wrong_convs_in_fp32": run.fp32_convs.get("student", []),
         "resumed_from_step": resumed_from,
         "diverged_at_step": diverged,
         "targets": config.targets,

@@ -26,6 +26,8 @@ steps:
       frames: {split: train, generated: 400}   # the unpruned network labels every frame
       val: {split: val, count: 8}   # KL to the unpruned network per epoch; the closest epoch is kept
       keep_best: true
+      cutmix: 1.0         # the teacher labels crops with another crop's box pasted in
+      precision: auto     # bf16 where the CPU has it; convs its bf16 kernels get wrong in fp32
   - fuse_bn: {}
   - export: {opset: 17, simplify: true, dynamic_batch: true}
   - quantize:

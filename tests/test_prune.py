@@ -761,17 +761,19 @@ def test_a_cpu_minute_budget_sets_the_steps_and_resumes_to_the_same_artefact(
     tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Each optimizer step costs 0.5 s of a fake CPU clock (1 s after the interruption), the
-    first two 4 s more (kernels created): the budget buys the steps it pays for at 0.5 s, less
-    the 8 s and the val share (counted here, their CPU within the budget; twice the budget,
-    about twice the steps), and a run interrupted mid-way resumes with the step count its first
-    steps measured, ending as the uninterrupted run did."""
+    first two 4 s more (kernels created) and the 3 the probe times 0.5 s more (a busy moment):
+    the budget buys what is left after the first epoch at that epoch's cost a step, the
+    warm-up's extra taken off (twice the budget, more than twice the steps), not what the
+    probe guessed; a run interrupted mid-way resumes with that count, ending as the
+    uninterrupted run did."""
     import time
 
     cpu, taken, cost = [0.0], [], [0.5]
     real_step = torch.optim.SGD.step
 
     def costly(self, *args, **kwargs):
-        cpu[0] += cost[0] + (4.0 if len(taken) < 2 else 0.0)
+        n = len(taken)
+        cpu[0] += cost[0] + (4.0 if n < 2 else 0.5 if n < 5 else 0.0)
         taken.append(1)
         return real_step(self, *args, **kwargs)
 
@@ -785,11 +787,15 @@ def test_a_cpu_minute_budget_sets_the_steps_and_resumes_to_the_same_artefact(
         report = json.loads((out / name / "report.json").read_text())
         runs[name] = next(s for s in report["steps"] if s["name"] == "finetune")["checks"]
         assert runs[name]["steps"] == len(taken) and runs[name]["cpu_minutes_budget"] == minutes
-        assert 0.5 * len(taken) + 8.0 <= minutes * 60
-        per_epoch, val = math.ceil(runs[name]["frames"] / 2), len(runs[name]["val_frames"])
-        assert len(taken) == int((minutes * 60 - 8.0) / (0.5 * (per_epoch + val)) * per_epoch)
+        # the first epoch (the val check is free on this clock), less the first two's extra
+        # over the probe's 1 s a step
+        per_epoch = math.ceil(runs[name]["frames"] / 2)
+        first_epoch = 0.5 * per_epoch + 2 * 4.0 + 3 * 0.5
+        per_step = (first_epoch - (2 * 4.5 - 2 * 1.0)) / per_epoch
+        assert len(taken) == per_epoch + int((minutes * 60 - first_epoch) / per_step)
+        assert first_epoch + 0.5 * (len(taken) - per_epoch) <= minutes * 60
         taken.clear()
-    assert runs["large"]["steps"] > 2 * runs["small"]["steps"]  # (36 − 8) s against (18 − 8)
+    assert runs["large"]["steps"] > 2 * runs["small"]["steps"]
 
     def interrupted(self, *args, **kwargs):  # Ctrl-C in the second epoch
         if len(taken) == per_epoch + 2:
@@ -843,11 +849,29 @@ def test_warmup_scales_the_first_step_and_clipping_bounds_it(
     assert np.linalg.norm(moved(", max_grad_norm: 1.0e-4")) == pytest.approx(5.0 * 1e-4, rel=1e-3)
 
 
+def _pruned_for_a_bf16_trial(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, precision: str
+) -> tuple[Any, Any]:
+    """A tiny CM3 pruned by half, and the config of a 3-step fine-tune of it in ``precision``."""
+    steps = (
+        "  - prune: {ratio: 0.5}\n"
+        "  - finetune: {steps: 3, batch_size: 2, crop: null, val: {split: val, count: 1}, "
+        f"lr: 0.01, precision: {precision}}}\n"
+        "  - export: {}\n"
+    )
+    recipe = write_recipe(tmp_path / "t.yaml", tiny_checkpoint, tiny_data, steps)
+    ctx = build_context(load_recipe(recipe)[0], tmp_path / precision)
+    config = load_recipe(recipe)[0].steps
+    STEPS["prune"].apply(config[0].config, ctx)
+    return ctx, config[1].config
+
+
 def test_bf16_trains_student_and_teacher_in_bfloat16_and_hands_back_fp32_weights(
     tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """``precision: bf16``: every conv of student and teacher computes in bfloat16 while training
-    (seen by hooks of our own), never in the val check; the weights stay FP32, come back in the
+    """``precision: bf16``: the convs of student and teacher compute in bfloat16 while training
+    (seen by hooks of our own; those this CPU's kernels get wrong in fp32, tested below), never
+    in the val check; the weights stay FP32, come back in the
     standard layout and move as the FP32 run's do, to bf16's rounding. ``auto`` is bf16 where the
     CPU has it natively, else fp32, and the report says which ran. QAT refuses bf16."""
     import cmsnet_export.finetune as finetune_module
@@ -856,23 +880,14 @@ def test_bf16_trains_student_and_teacher_in_bfloat16_and_hands_back_fp32_weights
         precision: str, runs: str | None = None
     ) -> tuple[torch.Tensor, dict[str, set[torch.dtype]]]:
         """The weights' move in 3 steps, and the dtypes the convs computed in meanwhile."""
-        steps = (
-            "  - prune: {ratio: 0.5}\n"
-            "  - finetune: {steps: 3, batch_size: 2, crop: null, val: {split: val, count: 1}, "
-            f"lr: 0.01, precision: {precision}}}\n"
-            "  - export: {}\n"
-        )
-        recipe = write_recipe(tmp_path / "t.yaml", tiny_checkpoint, tiny_data, steps)
-        ctx = build_context(load_recipe(recipe)[0], tmp_path / precision)
-        config = load_recipe(recipe)[0].steps
-        STEPS["prune"].apply(config[0].config, ctx)
+        ctx, config = _pruned_for_a_bf16_trial(tiny_checkpoint, tiny_data, tmp_path, precision)
         before = torch.cat([p.detach().flatten() for p in ctx.model.parameters()])
         seen: dict[str, set[torch.dtype]] = {"student": set(), "teacher": set()}
         for who, model in (("student", ctx.model), ("teacher", ctx.reference)):
             for m in model.modules():
                 if isinstance(m, torch.nn.Conv2d):
                     m.register_forward_hook(lambda _m, _a, out, w=who: seen[w].add(out.dtype))
-        ran = STEPS["finetune"].apply(config[1].config, ctx).checks["precision"]
+        ran = STEPS["finetune"].apply(config, ctx).checks["precision"]
         assert ran == (runs or precision)
         params = list(ctx.model.parameters())
         assert all(p.dtype == torch.float32 for p in params)
@@ -898,6 +913,69 @@ def test_bf16_trains_student_and_teacher_in_bfloat16_and_hands_back_fp32_weights
         from cmsnet_export.quantization.config import QuantizeConfig
 
         QuantizeConfig.model_validate({"qat": {"precision": "bf16"}})
+
+
+class _GarbageGradient(torch.autograd.Function):
+    """Identity forward; a backward that returns garbage, as oneDNN's channels-last bf16
+    kernel does for a dilated depthwise conv's weight gradient on a Zen 5 (docs/pruning.md)."""
+
+    @staticmethod
+    def forward(ctx: Any, weight: torch.Tensor) -> torch.Tensor:
+        return weight.view_as(weight)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
+        return grad * 1e30 + 1e30
+
+
+def test_bf16_runs_the_convs_whose_bf16_kernels_are_wrong_in_fp32(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With a bf16 kernel planted that gets every dilated conv's weight gradient wrong, the
+    check finds exactly those convs (beside any this CPU really gets wrong), they compute in
+    fp32 while the rest trains in bf16, the report lists them, and the weights move as the
+    fp32 run's do: without the fp32 detour the garbage throws them out to norm inf."""
+    from cmsnet_export.bf16_kernels import wrong_bf16_convs
+
+    model = build("CM3", input_size=TINY_INPUT).eval()
+    x = torch.randn(2, 3, *TINY_INPUT).contiguous(memory_format=torch.channels_last)
+    real = set(wrong_bf16_convs(model, x))
+    dilated = {
+        n
+        for n, m in model.named_modules()
+        if isinstance(m, torch.nn.Conv2d) and m.dilation != (1, 1)
+    }
+    assert dilated  # CM3 is OS16: blocks 14-16 trade their stride for dilation
+    conv_forward = torch.nn.Conv2d._conv_forward
+
+    def faulty(self, inputs, weight, bias):  # type: ignore[no-untyped-def]
+        if inputs.dtype == torch.bfloat16 and self.dilation != (1, 1):
+            weight = _GarbageGradient.apply(weight)
+        return conv_forward(self, inputs, weight, bias)
+
+    monkeypatch.setattr(torch.nn.Conv2d, "_conv_forward", faulty)
+    assert set(wrong_bf16_convs(model, x)) == dilated | real
+
+    def tuned(precision: str) -> tuple[torch.Tensor, dict[str, Any], dict[str, set[torch.dtype]]]:
+        ctx, config = _pruned_for_a_bf16_trial(tiny_checkpoint, tiny_data, tmp_path, precision)
+        before = torch.cat([p.detach().flatten() for p in ctx.model.parameters()])
+        seen: dict[str, set[torch.dtype]] = {}
+        for name, m in ctx.model.named_modules():
+            if isinstance(m, torch.nn.Conv2d):
+                hook = lambda _m, _a, out, n=name: seen.setdefault(n, set()).add(out.dtype)  # noqa: E731
+                m.register_forward_hook(hook)
+        checks = STEPS["finetune"].apply(config, ctx).checks
+        after = torch.cat([p.detach().flatten() for p in ctx.model.parameters()])
+        return after - before, checks, seen
+
+    fp32, _, _ = tuned("fp32")
+    bf16, checks, seen = tuned("bf16")
+    assert checks["diverged_at_step"] is None
+    assert float(torch.dot(fp32, bf16) / fp32.norm() / bf16.norm()) > 0.99
+    assert set(checks["bf16_wrong_convs_in_fp32"]) >= dilated
+    assert {n for n, dtypes in seen.items() if torch.bfloat16 not in dtypes} == set(
+        checks["bf16_wrong_convs_in_fp32"]
+    )
 
 
 def test_feature_distillation_adds_the_block_outputs_distance(tiny_checkpoint: Path) -> None:
