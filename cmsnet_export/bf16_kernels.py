@@ -4,11 +4,13 @@ while the rest trains in bf16.
 Measured (torch 2.13.0+cpu, AMD EPYC family 26 model 2, Zen 5 with AVX-512 BF16, 2026-12-25):
 in channels-last bf16, the weight gradient of a dilated depthwise 3×3 conv (240 channels, a batch
 of 4 31×49 maps) is garbage on every one of 100 random batches, off by 1e31–1e35 against fp64
-(cosine with the true gradient about 0), while its output and input gradient, and every
-undilated conv's weight gradient, are right to 0.3 %. CM0's dilated blocks at output stride 8
+(cosine with the true gradient about 0), while its output and input gradient, and the same conv
+undilated, are right to 0.3 %; no undilated conv of CM0–CM8 is off by more than 5 % (a 241×385
+crop). CM0's dilated blocks at output stride 8
 are such convs, and its bf16 fine-tune ended in NaN; at output stride 16 CM3's (16×25 maps) are
 right. The fault depends on oneDNN's kernel choice (ISA, shape, version), so each conv is checked
-on this machine at the shape it trains at, rather than listed by rule.
+on this machine at the shape it trains at (the first batch's: with `crop: null` and scale jitter
+later batches differ), rather than listed by rule.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from typing import Any
 import torch
 from torch import nn
 
-#: a bf16 weight gradient further than this from fp32's (relative L2) is wrong, not rounded:
+#: a bf16 output or gradient further than this from fp32's (relative L2) is wrong, not rounded:
 #: right ones measured 0.2–0.3 %, wrong ones 1e31 and more
 TOLERANCE = 0.05
 
