@@ -91,6 +91,15 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def cpu_seconds() -> float:
+    """User + system CPU seconds of this process (every thread) and of its finished children:
+    what a budget in CPU minutes is charged, and what ``/usr/bin/time`` would add up."""
+    own, children = (
+        resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
+    )
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
 def time_predictors(
     predictors: Mapping[str, Any], frame: np.ndarray, iterations: int, warmup: int, threads: int
 ) -> Interleaved:

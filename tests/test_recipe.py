@@ -3,8 +3,16 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
+import hashlib
+import importlib
 import json
+import resource
+import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -17,7 +25,7 @@ from cmsnet_export.errors import RecipeError
 from cmsnet_export.models import build, count_macs
 from cmsnet_export.recipe import json_schema, load_recipe
 from cmsnet_export.report.format import pct_interval
-from cmsnet_export.steps import fuse_bn, output_stride, remove
+from cmsnet_export.steps import STEPS, fuse_bn, output_stride, remove
 from cmsnet_export.steps.base import StepContext
 
 EXACT = "  - remove: {softmax: argmax, dropout: true}\n  - fuse_bn: {}\n  - export: {opset: 17}\n"
@@ -28,12 +36,51 @@ def run(recipe: Path, out: Path) -> dict:
     return json.loads((out / recipe.stem / "report.json").read_text())
 
 
-def test_fp32_recipe_writes_artefact_and_report(
-    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
-) -> None:
-    report = run(
-        write_recipe(tmp_path / "fp32.yaml", tiny_checkpoint, tiny_data, EXACT), tmp_path / "out"
+def _own_cpu_seconds() -> float:
+    """This test process's CPU seconds, all threads and finished children, read here."""
+    own, children = (
+        resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
     )
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+def _burning(work: Callable[..., Any], seconds: float) -> Callable[..., Any]:
+    """``work`` after two threads have each burnt ``seconds`` of their own CPU time at once:
+    2 × ``seconds`` of CPU in about ``seconds`` of wall time (hashing releases the GIL)."""
+
+    def burn() -> None:
+        start, data = time.thread_time(), bytes(1 << 20)
+        while time.thread_time() - start < seconds:
+            hashlib.sha256(data).digest()
+
+    def burnt(*args: Any, **kwargs: Any) -> Any:
+        threads = [threading.Thread(target=burn) for _ in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        return work(*args, **kwargs)
+
+    return burnt
+
+
+def test_fp32_recipe_writes_artefact_and_report(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a step and the accuracy phase each burn a known CPU time in two threads, which the
+    # report's CPU seconds must count (all threads, not wall time; the phases after the steps too)
+    build_module = importlib.import_module("cmsnet_export.pipeline.build")  # not its build()
+    fuse = STEPS["fuse_bn"]
+    monkeypatch.setitem(
+        STEPS, "fuse_bn", dataclasses.replace(fuse, apply=_burning(fuse.apply, 0.5))
+    )
+    monkeypatch.setattr(
+        build_module, "measure_accuracy", _burning(build_module.measure_accuracy, 0.5)
+    )
+    recipe = write_recipe(tmp_path / "fp32.yaml", tiny_checkpoint, tiny_data, EXACT)
+    before = _own_cpu_seconds()
+    report = run(recipe, tmp_path / "out")
+    spent = _own_cpu_seconds() - before
     folder = tmp_path / "out" / "fp32"
     assert {p.name for p in folder.iterdir()} == {
         "model.onnx", "report.json", "report.md", "report.html"
@@ -72,6 +119,16 @@ def test_fp32_recipe_writes_artefact_and_report(
     # the session's own memory (fresh process) and the whole run's peak, both measured
     memory = report["memory"]
     assert 0 < memory["runtime_mb"] < memory["peak_rss_mb"]
+    # the run's CPU seconds are what this process spent on it (all but loading the recipe and
+    # writing the report), each step's a share of them, and each step's peak so far rises to
+    # the run's peak
+    steps = report["steps"]
+    fused = next(s for s in steps if s["name"] == "fuse_bn")
+    assert fused["cpu_seconds"] >= 1.0  # both threads' 0.5 s
+    assert sum(s["cpu_seconds"] for s in steps) + 1.0 <= report["cpu_seconds"] <= spent + 0.05
+    peaks = [s["peak_rss_mb"] for s in steps]
+    assert peaks == sorted(peaks) and 0 < peaks[-1] <= memory["peak_rss_mb"]
+    assert f"{report['cpu_seconds']:.2f} CPU s" in md
 
 
 def test_deployment_io_uint8_in_uint8_labels_low_res(

@@ -18,7 +18,7 @@ from ..data.kamino import Frame, load_frames
 from ..data.sample import builtin_sample, resolve_data
 from ..deploy.targets import get_target
 from ..errors import CmsnetError
-from ..latency import peak_rss_mb
+from ..latency import cpu_seconds, peak_rss_mb
 from ..log_setup import print_plain
 from ..models import arrangement, count_macs
 from ..models.cmsnet import DEFAULT_INPUT
@@ -134,13 +134,16 @@ def run_steps(
         if i < len(step_reports):
             continue
         log(f"step {i + 1}/{len(recipe.steps)}: {step.name}")
-        t0 = time.time()
+        t0, cpu0 = time.time(), cpu_seconds()
         result = STEPS[step.name].apply(step.config, ctx)
         step_reports.append(
             {
                 "name": step.name,
                 "config": step.config.model_dump(mode="json"),
                 "seconds": round(time.time() - t0, 3),
+                "cpu_seconds": round(cpu_seconds() - cpu0, 1),
+                # the process's peak so far: the first step that reaches the run's peak made it
+                "peak_rss_mb": round(peak_rss_mb(), 1),
                 "changed": result.summary,
                 "checks": result.checks,
             }
@@ -174,7 +177,7 @@ def build(
     says which; the run goes on from the first step it did not do. ``resume_dir``: where the
     fine-tune keeps its per-epoch state (:attr:`StepContext.resume_dir`).
     """
-    started = time.time()
+    started, cpu_started = time.time(), cpu_seconds()
     ctx = build_context(recipe, workdir, log)
     ctx.resume_dir = resume_dir
     eval_frames, eval_images, eval_labels = ctx.load(ctx.eval_frames)
@@ -186,6 +189,7 @@ def build(
         recipe, ctx, predictors, eval_frames, eval_images, eval_labels, report
     )
     prune_files(ctx)
+    report["cpu_seconds"] = round(cpu_seconds() - cpu_started, 1)  # the timing phase adds its own
     kept = max(recipe.report.examples, *recipe.report.latency.batches)
     built = Built(
         recipe,

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from ..bench import fresh_process_memory_mb
-from ..latency import time_interleaved
+from ..latency import cpu_seconds, time_interleaved
 from .accuracy import Predictors
 from .build import Built, Log
 from .publish import write_report
@@ -71,6 +71,9 @@ def measure_latency(built: Built, predictors: Predictors, log: Log) -> None:
 def time_and_write(built: Built, predictors: Predictors, log: Log) -> None:
     """The last phases, latency then the report; the run's seconds leave out any wait between
     :func:`build` and this (a sweep queues variants for the timing machine)."""
-    started = time.time()
+    started, cpu_started = time.time(), cpu_seconds()
     measure_latency(built, predictors, log)
+    built.report["cpu_seconds"] = round(
+        built.report.get("cpu_seconds", 0.0) + cpu_seconds() - cpu_started, 1
+    )
     write_report(built, built.seconds + time.time() - started)

@@ -288,8 +288,17 @@ def _figures_html(report: Mapping[str, Any]) -> str:
 
 def _steps_html(steps: Sequence[Mapping[str, Any]]) -> str:
     return "<h2>Steps</h2>" + table_html(
-        ["step", "seconds", "what changed"],
-        [[s["name"], num(s.get("seconds")), s.get("changed", "")] for s in steps],
+        ["step", "seconds", "CPU seconds", "peak RSS so far, MiB", "what changed"],
+        [
+            [
+                s["name"],
+                num(s.get("seconds")),
+                num(s.get("cpu_seconds")),
+                num(s.get("peak_rss_mb")),
+                s.get("changed", ""),
+            ]
+            for s in steps
+        ],
     )
 
 
@@ -312,6 +321,7 @@ def _artefact_html(report: Mapping[str, Any]) -> str:
         f"inputs/outputs: {esc(', '.join(io))}",
         f"MACs: {model.get('macs_artifact_torch', 0):,} (PyTorch) / {model.get('macs_artifact_onnx', 0):,} (ONNX graph)",
         f"memory: runtime session {esc(mem.get('runtime_mb', '–'))} MiB, peak RSS {esc(mem.get('peak_rss_mb', '–'))} MiB",
+        f"the run: {num(report.get('seconds'))} s wall, {num(report.get('cpu_seconds'))} CPU s (every thread)",
         f"environment: {esc(env.get('cpu', ''))}, {esc(env.get('threads', ''))} threads, "
         f"{esc(env.get('machine', ''))}, {esc(env.get('date', ''))}",
     ]

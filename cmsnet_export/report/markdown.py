@@ -155,8 +155,17 @@ def render_report_markdown(report: dict[str, Any]) -> str:
     out += ["", "## Steps", ""]
     out.append(
         table(
-            ["step", "seconds", "what changed"],
-            [[s["name"], num(s["seconds"]), s["changed"]] for s in report["steps"]],
+            ["step", "seconds", "CPU seconds", "peak RSS so far, MiB", "what changed"],
+            [
+                [
+                    s["name"],
+                    num(s["seconds"]),
+                    num(s.get("cpu_seconds")),
+                    num(s.get("peak_rss_mb")),
+                    s["changed"],
+                ]
+                for s in report["steps"]
+            ],
         )
     )
     if report.get("notes"):
@@ -293,6 +302,7 @@ def _artefact_lines(report: dict[str, Any]) -> list[str]:
         f"- inputs/outputs: {', '.join(io)}",
         f"- MACs: {model['macs_artifact_torch']:,} (PyTorch) / {model['macs_artifact_onnx']:,} (ONNX graph)",
         f"- memory: runtime session {report['memory']['runtime_mb']} MiB, peak RSS {report['memory']['peak_rss_mb']} MiB",
+        f"- the run: {num(report.get('seconds'))} s wall, {num(report.get('cpu_seconds'))} CPU s (every thread)",
         f"- environment: {report['environment']['cpu']}, {report['environment']['threads']} threads",
     ]
 
