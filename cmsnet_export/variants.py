@@ -151,16 +151,22 @@ class RecipeVariants:
         return ctx.onnx_path
 
     def score(
-        self, variants: dict[str, Path], split: str, threads: int = 2
+        self, variants: dict[str, Path], split: str, threads: int = 2, keep: bool = False
     ) -> dict[str, Evaluation]:
-        """Each variant and the reference ("reference") on every frame of ``split``.
+        """Each variant and the reference ("reference") on every frame of ``split``; ``keep``:
+        with every frame's labels (``predictions``), for a look at where the misses are.
 
         A table a person chooses a row from needs a column of a split the rows were not
         reported on: choose on val, read the eval split's numbers of the row chosen.
         """
         frames, images, labels = self.base.load(self.base.data.split(split))
         return evaluate(
-            self._predictors(variants, threads), frames, images, labels, self.base.class_names
+            self._predictors(variants, threads),
+            frames,
+            images,
+            labels,
+            self.base.class_names,
+            keep_predictions=len(frames) if keep else 0,
         )
 
     def _predictors(self, variants: dict[str, Path], threads: int) -> dict[str, Any]:

@@ -183,13 +183,15 @@ def test_agreement_scores_finished_files_against_the_recipe_reference(
     onnx.save(graph, str(tmp_path / "zeros" / "model.onnx"))
     done = _script(
         "agreement.py", str(recipe), str(exact), str(tmp_path / "zeros" / "model.onnx"),
-        "--splits", "test", "--threads", "1",
+        "--splits", "test", "--threads", "1", "--misses",
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
+    scores, _, where = done.stdout.partition("| artefact | split | misses")
     rows = {
-        r.split(" | ")[0][2:]: r.split(" | ")
-        for r in done.stdout.splitlines()
-        if r.startswith("| ")
+        r.split(" | ")[0][2:]: r.split(" | ") for r in scores.splitlines() if r.startswith("| ")
+    }
+    missed = {
+        r.split(" | ")[0][2:]: r.split(" | ") for r in where.splitlines() if r.startswith("| ")
     }
     # each cell's figure first, its 90 % interval after it where the split has the sequences
     exact_row, zeros_row = rows["fp32/model.onnx"], rows["zeros/model.onnx"]
@@ -208,5 +210,32 @@ def test_agreement_scores_finished_files_against_the_recipe_reference(
     # against the first file (which agrees on every pixel): the share minus 100 pp
     versus = zeros_row[7].removesuffix(" |").replace("−", "-")
     assert float(versus.split()[0]) == pytest.approx(share - 100, abs=0.006)
+    # where the misses are: every pixel the reference does not label 0, so computed here, their
+    # share within 3 px of a class boundary of the reference by a disc of offsets
+    assert missed["fp32/model.onnx"][2] == "0.00 %"
+    zeros = missed["zeros/model.onnx"]
+    assert float(zeros[2].split()[0]) == pytest.approx(100 - share, abs=0.006)
+    edge = np.zeros(labels.shape, dtype=bool)
+    edge[:, 1:] |= labels[:, 1:] != labels[:, :-1]
+    edge[:, :-1] |= labels[:, 1:] != labels[:, :-1]
+    edge[:, :, 1:] |= labels[:, :, 1:] != labels[:, :, :-1]
+    edge[:, :, :-1] |= labels[:, :, 1:] != labels[:, :, :-1]
+    near = np.zeros_like(edge)
+    padded = np.pad(edge, ((0, 0), (3, 3), (3, 3)))
+    h, w = labels.shape[1:]
+    for dy in range(-3, 4):
+        for dx in range(-3, 4):
+            if dy * dy + dx * dx <= 9:
+                near |= padded[:, 3 + dy : 3 + dy + h, 3 + dx : 3 + dx + w]
+    wrong = labels != 0
+    assert 0 < (wrong & near).sum() < wrong.sum()  # a figure that can be wrong either way
+    at_edge, share_there = zeros[3].split(" (")
+    assert float(at_edge.split()[0]) == pytest.approx(
+        100 * (wrong & near).sum() / wrong.sum(), abs=0.06
+    )
+    assert float(share_there.split()[0]) == pytest.approx(100 * near.mean(), abs=0.06)
+    commonest = np.bincount(labels[wrong]).argmax()  # the file says 0 wherever it misses
+    names = load_checkpoint(checkpoint).class_names
+    assert zeros[4].startswith(f"{names[commonest]} → {names[0]} ")
     missing = _script("agreement.py", str(recipe), str(tmp_path / "nope.onnx"))
     assert missing.returncode == 2 and "no such file" in missing.stderr

@@ -131,6 +131,42 @@ def test_fp32_recipe_writes_artefact_and_report(
     assert f"{report['cpu_seconds']:.2f} CPU s" in md
 
 
+def test_a_steps_freed_heap_goes_back_before_the_next_step(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # remove leaves 252 MiB of freed heap between live chunks (glibc keeps it resident), then
+    # fuse_bn maps 256 MiB of its own: the run's peak must not hold both
+    pinned: list[bytes] = []
+    mib = 2**20
+
+    def fragments(work: Callable[..., Any]) -> Callable[..., Any]:
+        def apply(*args: Any, **kwargs: Any) -> Any:
+            chunks = [b"x" * (64 * 1024) for _ in range(256 * 16)]  # under mmap's threshold
+            pinned.extend(chunks[::64])  # 4 MiB among them, alive to the end: the heap cannot
+            del chunks  # shrink past them, so 252 MiB of freed chunks stay resident untrimmed
+            return work(*args, **kwargs)
+
+        return apply
+
+    def maps(work: Callable[..., Any]) -> Callable[..., Any]:
+        def apply(*args: Any, **kwargs: Any) -> Any:
+            block = np.ones(256 * mib, dtype=np.uint8)  # mmapped, touched
+            result = work(*args, **kwargs)
+            del block
+            return result
+
+        return apply
+
+    for name, wrap in (("remove", fragments), ("fuse_bn", maps)):
+        spec = STEPS[name]
+        monkeypatch.setitem(STEPS, name, dataclasses.replace(spec, apply=wrap(spec.apply)))
+    report = run(
+        write_recipe(tmp_path / "fp32.yaml", tiny_checkpoint, tiny_data, EXACT), tmp_path / "out"
+    )
+    peak = {s["name"]: s["peak_rss_mb"] for s in report["steps"]}
+    assert peak["fuse_bn"] - peak["remove"] < 128, peak  # measured 37 with the trim, 256 without
+
+
 def test_deployment_io_uint8_in_uint8_labels_low_res(
     tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
 ) -> None:

@@ -4,6 +4,9 @@ artefact scored and tidied in its folder, ready to be timed (here or in another 
 from __future__ import annotations
 
 import copy
+import ctypes
+import ctypes.util
+import gc
 import shutil
 import time
 from collections.abc import Callable, Sequence
@@ -125,6 +128,24 @@ class Built:
     peak_rss_mb: float
 
 
+_LIBC = ctypes.CDLL(ctypes.util.find_library("c") or None)
+
+
+def return_freed_memory() -> None:
+    """Hand the pages a finished step freed back to the OS (glibc's ``malloc_trim``).
+
+    glibc keeps freed heap chunks resident when a live allocation sits above them, and what the
+    next step allocates in its own way (ONNX Runtime's arenas, large mmapped arrays) does not
+    reuse them: measured on ``cm0_pruned_int8``, the quantize step then stacked 565 MiB on the
+    fine-tune's leftovers (peak 3961 MiB), with the trim it stayed under the fine-tune's (3410
+    MiB). A no-op where the C library has no ``malloc_trim`` (macOS, musl).
+    """
+    gc.collect()
+    trim = getattr(_LIBC, "malloc_trim", None)
+    if trim is not None:
+        trim(0)
+
+
 def run_steps(
     recipe: Recipe, ctx: StepContext, log: Log, done: StepsDone | None = None
 ) -> StepsDone:
@@ -136,6 +157,7 @@ def run_steps(
         log(f"step {i + 1}/{len(recipe.steps)}: {step.name}")
         t0, cpu0 = time.time(), cpu_seconds()
         result = STEPS[step.name].apply(step.config, ctx)
+        return_freed_memory()
         step_reports.append(
             {
                 "name": step.name,
