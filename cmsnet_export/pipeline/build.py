@@ -134,11 +134,12 @@ _LIBC = ctypes.CDLL(ctypes.util.find_library("c") or None)
 def return_freed_memory() -> None:
     """Hand the pages a finished step freed back to the OS (glibc's ``malloc_trim``).
 
-    glibc keeps freed heap chunks resident when a live allocation sits above them, and what the
-    next step allocates in its own way (ONNX Runtime's arenas, large mmapped arrays) does not
-    reuse them: measured on ``cm0_pruned_int8``, the quantize step then stacked 565 MiB on the
-    fine-tune's leftovers (peak 3961 MiB), with the trim it stayed under the fine-tune's (3410
-    MiB). A no-op where the C library has no ``malloc_trim`` (macOS, musl).
+    glibc keeps freed heap chunks resident when a live allocation sits above them. Measured on
+    ``cm0_pruned_int8``: without the trim the quantize step stacked 565 MiB on the fine-tune's
+    leftovers (peak 3961 MiB), with it the peak stayed at the fine-tune's (3410 MiB). That the
+    next step's allocations (ONNX Runtime's arenas, large mmapped arrays) do not reuse those
+    chunks is the likely reason, not a measured one. A no-op where the C library has no
+    ``malloc_trim`` (macOS, musl).
     """
     gc.collect()
     trim = getattr(_LIBC, "malloc_trim", None)
