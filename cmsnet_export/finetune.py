@@ -302,6 +302,15 @@ def _selected(ctx: StepContext, selection: FrameSelection) -> list[Frame]:
     return spread(frames, selection.count) if selection.count else frames
 
 
+def held_out(ctx: StepContext, config: FinetuneOptions) -> tuple[list[Frame], np.ndarray | None]:
+    """The val frames the fine-tune measures itself on (and ``keep_best`` picks by), loaded:
+    also what QAT measures its written file on, so the two figures share their frames."""
+    if config.val is None:
+        return [], None
+    frames, images, _ = ctx.load(_selected(ctx, config.val))
+    return frames, images
+
+
 def _prepare(ctx: StepContext, config: FinetuneOptions) -> _Run:
     """The training frames (a split, plus generated ones), the val frames, the optimizer."""
     frames, images, labels = ctx.load(_selected(ctx, config.frames))
@@ -314,7 +323,7 @@ def _prepare(ctx: StepContext, config: FinetuneOptions) -> _Run:
         images, labels = np.concatenate([images, more]), np.concatenate([labels, more_labels])
     if len(images) < 2:
         raise CmsnetError(f"fine-tuning needs at least 2 usable {config.frames.split} frames")
-    val_frames, val_images = ctx.load(_selected(ctx, config.val))[:2] if config.val else ([], None)
+    val_frames, val_images = held_out(ctx, config)
     per_epoch = math.ceil(len(images) / config.batch_size)
     parameters = ctx.model.parameters()
     optimizer: torch.optim.Optimizer = (

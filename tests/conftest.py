@@ -166,6 +166,21 @@ def shipped_cm3_at(size: tuple[int, int], folder: Path) -> Path:
     return save_checkpoint(model, folder / "cm3.safetensors", shipped.class_names)
 
 
+def confusion(truth: np.ndarray, predicted: np.ndarray, k: int) -> np.ndarray:
+    """The k×k confusion matrix (rows: truth), pixels whose truth is no class (255) left out:
+    computed here, not by the package, for tests that check its figures."""
+    kept = truth < k
+    codes = truth[kept].astype(np.int64) * k + predicted[kept].astype(np.int64)
+    return np.bincount(codes, minlength=k * k).reshape(k, k)
+
+
+def mean_iou(matrix: np.ndarray) -> float:
+    """mIoU over the classes present in the ground truth (rows), as docs/metrics define it."""
+    truth, diagonal = matrix.sum(axis=1), np.diag(matrix)
+    union = truth + matrix.sum(axis=0) - diagonal
+    return float(np.mean([diagonal[i] / union[i] for i in np.flatnonzero(truth)]))
+
+
 def write_recipe(path: Path, checkpoint: Path, data: Path, steps: str, extra: str = "") -> Path:
     """A recipe YAML with tiny latency settings, for tests."""
     path.write_text(

@@ -22,9 +22,10 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest
-from conftest import sensitive_cm3, write_recipe
+import torch
+from conftest import confusion, mean_iou, sensitive_cm3, write_recipe
 
-from cmsnet_export.checkpoint import save_checkpoint
+from cmsnet_export.checkpoint import load_checkpoint, save_checkpoint
 from cmsnet_export.cli import main
 from cmsnet_export.data.kamino import load_frames, normalise_batch, scan_kamino
 from cmsnet_export.report.compare import Constraints, compare
@@ -86,7 +87,7 @@ def test_int8_budget_is_fitted_on_val_and_reported_on_test(runs, tiny_data: Path
     _, images, truth = load_frames([by_rel[r] for r in reported["frames"]], SIZE)
     labels = {name: _labels(folder / name, images) for name in ("model.onnx", "model.int8.onnx")}
     k = len(report["accuracy"]["bootstrap"]["classes"])
-    miou = {name: _mean_iou(_confusion(truth, got, k)) for name, got in labels.items()}
+    miou = {name: mean_iou(confusion(truth, got, k)) for name, got in labels.items()}
     agreement = float((labels["model.onnx"] == labels["model.int8.onnx"]).mean())
     drop = 100 * (miou["model.onnx"] - miou["model.int8.onnx"])
     assert reported["pixel_agreement"] == pytest.approx(agreement, abs=1e-12)
@@ -206,20 +207,6 @@ def _labels(path: Path, images: np.ndarray) -> np.ndarray:
     )
 
 
-def _confusion(truth: np.ndarray, predicted: np.ndarray, k: int) -> np.ndarray:
-    """The k×k confusion matrix (rows: truth), pixels whose truth is no class (255) left out."""
-    kept = truth < k
-    codes = truth[kept].astype(np.int64) * k + predicted[kept].astype(np.int64)
-    return np.bincount(codes, minlength=k * k).reshape(k, k)
-
-
-def _mean_iou(matrix: np.ndarray) -> float:
-    """mIoU over the classes present in the ground truth (rows), as docs/metrics define it."""
-    truth, diagonal = matrix.sum(axis=1), np.diag(matrix)
-    union = truth + matrix.sum(axis=0) - diagonal
-    return float(np.mean([diagonal[i] / union[i] for i in np.flatnonzero(truth)]))
-
-
 def _exact_paired_difference(a: dict, b: dict) -> tuple[np.ndarray, np.ndarray]:
     """Every outcome of the paired bootstrap of ``a``'s artefact mIoU minus ``b``'s (pp), with its
     probability, sorted: Rao and Wu's rescaled bootstrap as the reports state it (per stratum of
@@ -254,8 +241,8 @@ def _exact_paired_difference(a: dict, b: dict) -> tuple[np.ndarray, np.ndarray]:
         weights, p = np.zeros(len(units)), 1.0
         for (members, _), (w, q) in zip(groups, outcome, strict=True):
             weights[members], p = w, p * q
-        miou_a = _mean_iou(np.tensordot(weights[unit_a], cells_a, axes=1))
-        miou_b = _mean_iou(np.tensordot(weights[unit_b], cells_b, axes=1))
+        miou_a = mean_iou(np.tensordot(weights[unit_a], cells_a, axes=1))
+        miou_b = mean_iou(np.tensordot(weights[unit_b], cells_b, axes=1))
         values.append(100 * (miou_a - miou_b))
         probs.append(p)
     order = np.argsort(values, kind="stable")
@@ -285,6 +272,42 @@ def test_reports_give_intervals_classes_and_bold_warnings(runs) -> None:
     for warning in fitted["warnings"]:
         assert f"**{warning}**" in md
         assert f"<strong>{escape(warning)}</strong>" in html
+
+
+@pytest.mark.parametrize("name", ["int8", "islands"])
+def test_the_reports_accuracy_is_what_the_written_file_scores(runs, tiny_data: Path, name) -> None:
+    """The report's accuracy block (the unmodified PyTorch network against the artefact on the
+    eval frames: mIoU drop, pixel agreement, each condition's drop and agreement, the
+    per-sequence matrices its intervals are drawn from), recomputed here from the checkpoint and
+    the written file in ONNX Runtime on the frames the report names, against their ground truth."""
+    folder, report = runs[name]
+    acc = report["accuracy"]
+    by_rel = {f.rel: f for f in scan_kamino(tiny_data).frames}
+    frames = [by_rel[r] for r in report["data"]["eval_frames"]]
+    _, images, truth = load_frames(frames, SIZE)
+    network = load_checkpoint(report["model"]["checkpoint"]).model.eval()
+    with torch.inference_mode():
+        ours = network(torch.from_numpy(normalise_batch(images))).argmax(1).numpy()
+    theirs = _labels(folder / report["artifact"], images)
+    k = len(acc["bootstrap"]["classes"])
+
+    def scored(keep: np.ndarray) -> tuple[float, float]:
+        miou = [mean_iou(confusion(truth[keep], got[keep], k)) for got in (ours, theirs)]
+        return 100 * (miou[0] - miou[1]), float((ours[keep] == theirs[keep]).mean())
+
+    everything = np.ones(len(frames), bool)
+    assert (acc["miou_drop_pp"], acc["pixel_agreement"]) == pytest.approx(scored(everything))
+    tags = {t for f in frames for t in f.tags}
+    assert set(acc["per_condition_drop_pp"]) == set(acc["per_condition_agreement"]) == tags
+    for tag in tags:
+        drop, agreement = scored(np.array([tag in f.tags for f in frames]))
+        assert acc["per_condition_drop_pp"][tag] == pytest.approx(drop), tag
+        assert acc["per_condition_agreement"][tag] == pytest.approx(agreement), tag
+    # the intervals' resampling units add up to these very frames' confusion matrices
+    for who, got in (("reference", ours), ("artifact", theirs)):
+        cells = acc["bootstrap"]["cells"]
+        total = sum(np.array(c[who].split(), float).reshape(k, k) for c in cells)
+        np.testing.assert_array_equal(total, confusion(truth, got, k))
 
 
 def _read_cache_independently(path: Path) -> tuple[str, dict[str, float]]:

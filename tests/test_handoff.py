@@ -98,9 +98,23 @@ def test_describe(built: dict[str, Path], capsys: pytest.CaptureFixture[str]) ->
     main(["describe", str(built["int8"]), "--json"])
     result = json.loads(capsys.readouterr().out)
     assert result["metadata"]["precision"] == "int8"
-    # the onnxruntime preset keeps the stem in float: one float island, the rest int8
-    assert result["conv_precision"]["float island"] >= 1 and result["conv_precision"]["int8"] > 10
-    assert result["convs"][next(iter(result["convs"]))] == "float island"
+    # each conv as the written graph has it: int8 where its data and its weights come through
+    # a DequantizeLinear, else a float island; the onnxruntime preset keeps the stem in float
+    graph = onnx.load(str(built["int8"]))
+    writer = {o: n.op_type for n in graph.graph.node for o in n.output}
+    expected = {
+        n.name: "int8"
+        if all(writer.get(n.input[i]) == "DequantizeLinear" for i in (0, 1))
+        else "float island"
+        for n in graph.graph.node
+        if n.op_type == "Conv"
+    }
+    assert result["convs"] == expected
+    islands = [name for name, kind in expected.items() if kind == "float island"]
+    assert islands and all("stem" in name or "classifier" in name for name in islands), islands
+    assert result["conv_precision"] == {
+        kind: list(expected.values()).count(kind) for kind in set(expected.values())
+    }
     assert result["macs"] > 0 and result["bytes"] == built["int8"].stat().st_size
     main(["describe", str(built["fp16"]), "--json"])
     fp16 = json.loads(capsys.readouterr().out)

@@ -610,6 +610,7 @@ def test_searched_ratios_meet_the_mac_target_and_prune_the_insensitive_group_mos
         bn.weight.zero_()
         bn.bias.zero_()
     whole = sum(r.macs for r in layer_table(ctx.model, TINY_INPUT))
+    before = _out_channels(ctx.model)
     checks = prune()
     search = checks["search"]
     kept = sum(r.macs for r in layer_table(ctx.model, TINY_INPUT)) / whole
@@ -622,9 +623,25 @@ def test_searched_ratios_meet_the_mac_target_and_prune_the_insensitive_group_mos
     at_most = {g: rows["0.75"] for g, rows in search["sensitivity"].items()}
     assert at_most["blocks.3"] == min(at_most.values())
     assert sum(v > 1e-6 for v in at_most.values()) >= len(at_most) // 2  # the others matter
-    assert checks["ratios"] == chosen  # what was pruned is what the search chose
+    # what was pruned is what the search chose: each group's convs, counted on the network
+    after = _out_channels(ctx.model)
+    members = {
+        "pyramid": [n for n in before if n.startswith("pyramid.branches.")],
+        "projection": [n for n in before if n.startswith("projection.")],
+    }
+    assert all(members.values()) and set(chosen) == {f"blocks.{i}" for i in range(1, 17)} | {
+        *members
+    }
+    for group, ratio in chosen.items():
+        for name in members.get(group, [f"backbone.{group}.conv.0.0"]):
+            share = after[name] / before[name]
+            assert 1 - ratio - 8 / before[name] <= share <= 1 - ratio, (group, ratio, name)
     val = {f.rel for f in scan_kamino(tiny_data).split("val")}
     assert search["frames"] and set(search["frames"]) <= val  # fitted on val only
+
+
+def _out_channels(model: torch.nn.Module) -> dict[str, int]:
+    return {n: m.out_channels for n, m in model.named_modules() if isinstance(m, torch.nn.Conv2d)}
 
 
 class _SlowBlock:

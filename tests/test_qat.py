@@ -35,6 +35,7 @@ QAT = (
 BC = "calibration: {frames: 4}, per_channel: false, bias_correction: true"
 STEPS = {
     "qat": EXACT + f"  - quantize: {{calibration: {{frames: 4}}, per_channel: false, {QAT}}}\n",
+    "ptq": EXACT + "  - quantize: {calibration: {frames: 4}, per_channel: false}\n",  # no QAT
     # the same int8 graph with bias correction, written without and with (one epoch of) QAT
     "ptq_bc": EXACT + f"  - quantize: {{{BC}}}\n",
     "qat_bc": EXACT + f"  - quantize: {{{BC}, {QAT.replace('epochs: 3', 'epochs: 1')}}}\n",
@@ -131,27 +132,31 @@ def _log_softmax(x: np.ndarray) -> np.ndarray:
 def test_the_written_qat_artefact_has_the_kl_the_report_says(runs, setup, name: str) -> None:
     """The held-out KL of the written model.int8.onnx to model.onnx, computed here in ONNX
     Runtime op by op (the Q/DQ graph as ONNX defines it) on the val frames the fine-tune
-    measured, is near the kept epoch's as the report gives it, and the gain is the file's.
+    measured, is the file's KL the report gives, and for the onnxruntime preset it is at most
+    0.8 of the KL of the same graph written without QAT (the report's "before", checked here
+    against that file: ``ptq`` is the same recipe without ``qat``).
 
-    Near, not equal: writing the trained graph recomputes each scale from its learned range
-    (an ulp off) and each bias on the new scales, and at this size, per tensor, one flipped
-    value grows through the network, differently on each CPU's kernels (measured for the
-    onnxruntime preset: 2026-12-24, AMD EPYC Zen 5 with VNNI, the file 16 % below the replay's
-    kept epoch and 58 % below epoch 0; 2026-12-25, AMD EPYC Zen 3, AVX2 only, 46 % above the
-    kept epoch and 10 % below epoch 0; the replay before training is exact, see the next test).
-    So the tolerance is a factor 1.6 and the gain is asked in sign only. That no longer reliably
-    catches a file written from the pre-QAT weights (on the Zen 5 38 % off, at epoch 0's KL):
-    the report should carry the written file's own KL, not the replay's (open)."""
+    The report's file figures, not the replay's per-epoch ones, carry the claim: writing the
+    trained graph recomputes each scale from its learned range (an ulp off) and each bias on the
+    new scales, and at this size, per tensor, one flipped value grows through the network,
+    differently on each CPU's kernels (the onnxruntime preset's file was 16 % below the replay's
+    kept epoch on an AMD EPYC Zen 5 with VNNI, 2026-12-24, and 46 % above it on a Zen 3, AVX2
+    only, 2026-12-25). Measured on the Zen 5 (2026-12-25): the file 0.00219 → 0.00096 (the replay
+    0.00219 → 0.00115); written from the pre-QAT weights with the learned ranges, 0.00212, which
+    fails. The tensorrt preset's file went 0.00154 → 0.00176 there, one epoch making it worse
+    while its replay went 0.00215 → 0.00171: the report's note must say so whenever it happens."""
     folder, report = runs[name]
-    qat = _quantize(report)["qat"]
+    file_kl = _quantize(report)["qat"]["file_kl"]
     frames = scan_kamino(setup["data"]).split("val")[:4]  # the recipe's val: {count: 4}
     _, images, _ = load_frames(frames, QUARTER)
     kl = _kl(folder, images)
-    by_epoch = {row["epoch"]: row["kl"] for row in qat["val"]}
-    kept = by_epoch[qat["kept_epoch"]]
-    assert kept / 1.6 < kl < kept * 1.6, (kl, by_epoch, qat["kept_epoch"])
-    if name == "qat":  # the gain is the file's, not only the replay's (in sign: see above)
-        assert kl < by_epoch[0], (kl, by_epoch)
+    assert kl == pytest.approx(file_kl["after"], rel=0.02), (kl, file_kl)
+    warned = any("no closer to the float graph" in note for note in report["notes"])
+    assert warned == (file_kl["after"] >= file_kl["before"]), (file_kl, report["notes"])
+    if name == "qat":
+        before = _kl(runs["ptq"][0], images)
+        assert before == pytest.approx(file_kl["before"], rel=0.02), (before, file_kl)
+        assert kl < 0.8 * before, (kl, before)
 
 
 def test_the_replay_qat_starts_from_is_the_int8_graph_it_was_given(runs, setup) -> None:

@@ -448,8 +448,18 @@ def test_tensorrt_preset_places_qdq_as_nvidia_recommends(
     assert report["layers"]["/classifier/Conv"] == "fp16"
     resize = next(n for n in graph.graph.node if n.op_type == "Resize")
     assert report["tensors"][resize.output[0]] == "fp16"
-    clip_out = {a.output[0] for a in activations}
-    assert {report["tensors"][t] for t in clip_out} <= {"int8", "fp16"}
+    # an activation only Q nodes read is stored int8 (the Q fuses into the conv writing it);
+    # one a float layer reads (the head's input) stays in the build's float precision
+    readers: dict[str, set[str]] = {}
+    for node in graph.graph.node:
+        for name in node.input:
+            readers.setdefault(name, set()).add(node.op_type)
+    expected = {
+        a.output[0]: "int8" if readers.get(a.output[0]) == {"QuantizeLinear"} else "fp16"
+        for a in activations
+    }
+    assert {t: report["tensors"][t] for t in expected} == expected
+    assert set(expected.values()) == {"int8", "fp16"}
 
 
 def test_tensorrt_nodes_kept_in_float_leave_a_graph_tensorrt_imports(

@@ -148,16 +148,20 @@ def test_a_steps_freed_heap_goes_back_before_the_next_step(
 
         return apply
 
-    def maps(work: Callable[..., Any]) -> Callable[..., Any]:
-        def apply(*args: Any, **kwargs: Any) -> Any:
-            block = np.ones(256 * mib, dtype=np.uint8)  # mmapped, touched
-            result = work(*args, **kwargs)
-            del block
-            return result
+    def maps(size_mib: int) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+        def wrap(work: Callable[..., Any]) -> Callable[..., Any]:
+            def apply(*args: Any, **kwargs: Any) -> Any:
+                block = np.ones(size_mib * mib, dtype=np.uint8)  # mmapped, touched
+                result = work(*args, **kwargs)
+                del block
+                return result
 
-        return apply
+            return apply
 
-    for name, wrap in (("remove", fragments), ("fuse_bn", maps)):
+        return wrap
+
+    # export then holds 1 GiB, more than the run's peak so far: the peaks are measured
+    for name, wrap in (("remove", fragments), ("fuse_bn", maps(256)), ("export", maps(1024))):
         spec = STEPS[name]
         monkeypatch.setitem(STEPS, name, dataclasses.replace(spec, apply=wrap(spec.apply)))
     report = run(
@@ -165,6 +169,8 @@ def test_a_steps_freed_heap_goes_back_before_the_next_step(
     )
     peak = {s["name"]: s["peak_rss_mb"] for s in report["steps"]}
     assert peak["fuse_bn"] - peak["remove"] < 128, peak  # measured 37 with the trim, 256 without
+    assert peak["export"] - peak["fuse_bn"] > 512, peak
+    assert report["memory"]["peak_rss_mb"] >= peak["export"]
 
 
 def test_deployment_io_uint8_in_uint8_labels_low_res(

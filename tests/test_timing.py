@@ -130,7 +130,14 @@ def test_the_report_says_how_timing_stopped(
     assert record["stopped_by"] == "interval" and BLOCK * MIN_BLOCKS <= record["runs"] < 200
     assert record["rule"] == {"ci": 0.9, "rel_halfwidth": 0.5, "min_runs": 10}
     assert report["latency"]["artifact"]["1"]["iterations"] == record["runs"]
-    assert report["speedup"] == record["estimate"]
+    # the headline is PyTorch's median over the file's, from the runs the report keeps (rounded
+    # to 3 decimals of a ms there), with each runtime where it belongs
+    timed = {who: report["latency"][who]["1"] for who in ("reference", "artifact")}
+    assert all(len(t["samples_ms"]) == record["runs"] for t in timed.values())
+    medians = {who: float(np.median(t["samples_ms"])) for who, t in timed.items()}
+    assert report["speedup"] == pytest.approx(medians["reference"] / medians["artifact"], rel=2e-3)
+    assert timed["reference"]["runtime"].startswith("pytorch")
+    assert timed["artifact"]["runtime"].startswith("onnxruntime")
     assert report["recipe"]["report"]["latency"]["stop"]["ci"] == 0.9
     line = (
         f"{record['runs']} runs of each of at most 200, stopped by the rule "

@@ -7,10 +7,11 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import REPO, TINY_INPUT
+from conftest import REPO, TINY_INPUT, confusion, mean_iou
 
 from cmsnet_export.checkpoint import load_checkpoint
 from cmsnet_export.cli import main
+from cmsnet_export.data.kamino import load_frames, normalise_batch, scan_kamino
 
 
 def _train_yaml(tmp_path: Path, data: Path, epochs: int = 2) -> Path:
@@ -69,7 +70,19 @@ def test_eval_prints_per_class_and_per_condition(
     assert result["frames"] >= 1 and result["split"] == "test"
     assert set(result["per_class"]) >= {"background", "road", "car", "person"}
     assert "off-road" in result["per_condition"] or "unpaved" in result["per_condition"]
-    assert 0 <= result["miou"] <= 1 and result["data"].startswith("kamino root")
+    assert result["data"].startswith("kamino root")
+    # the figures are the checkpoint's on the test split, recomputed here
+    checkpoint = load_checkpoint(tiny_checkpoint)
+    frames = scan_kamino(tiny_data).split("test")
+    _, images, truth = load_frames(frames, TINY_INPUT)
+    with torch.inference_mode():
+        labels = checkpoint.model(torch.from_numpy(normalise_batch(images))).argmax(1).numpy()
+    matrix = confusion(truth, labels, len(checkpoint.class_names))
+    assert result["frames"] == len(frames)
+    assert result["miou"] == pytest.approx(mean_iou(matrix), abs=1e-9)
+    road = checkpoint.class_names.index("road")
+    union = matrix[road].sum() + matrix[:, road].sum() - matrix[road, road]
+    assert result["per_class"]["road"]["iou"] == pytest.approx(matrix[road, road] / union)
 
 
 def test_eval_of_an_onnx_file_reads_its_input_size(

@@ -13,21 +13,27 @@ What comes out is the float graph with the trained weights and the learned range
 onnxruntime's calibration file; the preset's own quantizer then writes the QDQ graph from them,
 so every later stage (the budget, ``describe``, ``check``, ``verify``, the TensorRT preset's
 invariants) takes a QAT artefact unchanged. The scales in that graph are checked to be the
-learned ones.
+learned ones, and the written file's own KL to the float graph is measured on the val frames
+before and after, in ONNX Runtime: the replay's per-epoch KL is torch's, and the file is another
+evaluation of the trained network (each scale rewritten from its range, each bias on the new
+scales; at a small size, per tensor, one flipped value grows), so what the report says QAT
+bought is the file's, not only the replay's.
 """
 
 from __future__ import annotations
 
 import copy
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import onnx
 from onnx import numpy_helper
 from onnxruntime.quantization.calibrate import TensorData, load_tensors_data, save_tensors_data
 
+from ..bench import ort_session
 from ..errors import RecipeError
-from ..finetune import FinetuneOptions, finetune
+from ..finetune import FinetuneOptions, finetune, held_out
+from .calibration import FrameReader
 from .qdq_torch import QdqNetwork, replay
 from .quantizer import QdqQuantizer
 
@@ -53,6 +59,8 @@ def quantization_aware_training(
         f"quantize: quantization-aware fine-tuning of {len(student.convs)} int8 conv(s) and "
         f"{len(student.quantizers)} activation scale(s)"
     )
+    _, val_images = held_out(ctx, options)
+    before = _file_kl(quantizer, val_images, ctx.threads)
     train_ctx = copy.copy(ctx)
     train_ctx.model, train_ctx.reference = student, teacher  # type: ignore[assignment]
     record = finetune(train_ctx, options)
@@ -62,7 +70,54 @@ def quantization_aware_training(
     quantizer.quantize(excluded)
     record["scales_learned"] = len(student.quantizers)
     record["max_scale_change"] = _check_scales(quantizer, student)
+    after = _file_kl(quantizer, val_images, ctx.threads)
+    record["file_kl"] = {"before": before, "after": after}
+    if before is not None and after is not None and after >= before:
+        what = (
+            f"QAT's written int8 file is no closer to the float graph than the one it started "
+            f"from (val KL {before:.3g} → {after:.3g}, the file op by op in ONNX Runtime)"
+        )
+        ctx.log(f"warning: {what}")
+        ctx.notes.append(what)
     return trained, record
+
+
+def _file_kl(quantizer: QdqQuantizer, images: np.ndarray | None, threads: int) -> float | None:
+    """Mean per-pixel KL (T = 1) of the int8 file's logits (the tensor its last Resize
+    upsamples) to the float reference's, frame by frame; the file op by op, the Q/DQ graph as
+    ONNX defines it (ONNX Runtime's fused int8 kernels compute a slightly different network, and
+    the replay reproduces the definition). None without val frames."""
+    if images is None:
+        return None
+    sessions = [
+        _logits_session(onnx.load(str(quantizer.out)), "disabled", threads),
+        _logits_session(quantizer.reference, "all", threads),
+    ]
+    reader = FrameReader(quantizer.reference, images)
+    total = 0.0
+    for i in range(len(images)):
+        student, teacher = (_log_softmax(s.run(None, reader.batch(i))[0]) for s in sessions)
+        total += float((np.exp(teacher) * (teacher - student)).sum(axis=1).mean())
+    return total / len(images)
+
+
+def _logits_session(
+    model: onnx.ModelProto, optimization: Literal["all", "disabled"], threads: int
+) -> Any:
+    resizes = [n for n in model.graph.node if n.op_type == "Resize"]
+    if not resizes:
+        raise RecipeError("quantize.qat: the graph has no Resize, so no logits to compare")
+    tapped = onnx.ModelProto()
+    tapped.CopyFrom(model)
+    del tapped.graph.output[:]
+    tapped.graph.output.append(onnx.ValueInfoProto(name=resizes[-1].input[0]))
+    return ort_session(tapped.SerializeToString(), threads, ["CPUExecutionProvider"], optimization)
+
+
+def _log_softmax(x: np.ndarray) -> np.ndarray:
+    x = x.astype(np.float64)
+    x = x - x.max(axis=1, keepdims=True)
+    return x - np.log(np.exp(x).sum(axis=1, keepdims=True))
 
 
 def _with_weights(model: onnx.ModelProto, values: dict[str, np.ndarray]) -> onnx.ModelProto:
