@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 import torch
 
+from cmsnet_export.checkpoint import load_checkpoint, save_checkpoint
 from cmsnet_export.cli import main
+from cmsnet_export.data.kamino import load_frames, normalise_batch, scan_kamino
 from cmsnet_export.deploy.program.calibrate import correct_biases, measure_ranges, mse_amax
 from cmsnet_export.deploy.program.format import (
     PROGRAM_FILE,
@@ -276,7 +278,6 @@ def test_px2_recipe_writes_the_program_its_ranges_and_the_stand_in(px2_int8: Pat
         name, _, value = line.rpartition(":")
         ranges[name] = float(value)
     assert set(ranges) == set(ranged_tensors(program))
-    from cmsnet_export.data.kamino import load_frames, normalise_batch
     from cmsnet_export.verify import verification_frames
 
     _, images, _ = load_frames(
@@ -290,6 +291,56 @@ def test_px2_recipe_writes_the_program_its_ranges_and_the_stand_in(px2_int8: Pat
     ]["per_tensor_weights"]
     assert 0.5 < per_tensor["pixel_agreement"] <= 1.0
     assert any("per-tensor weights" in note for note in report["notes"])
+
+
+@pytest.fixture(scope="module")
+def px2_sensitive(tmp_path_factory: pytest.TempPathFactory, tiny_data: Path) -> Path:
+    """The PX2 recipe on a network whose labels int8 rounding flips (the shipped CM3 at this
+    size agrees 100 % per tensor and per channel alike, so it could not tell the two apart)."""
+    from tests.conftest import sensitive_cm3
+
+    root = tmp_path_factory.mktemp("px2sensitive")
+    checkpoint = save_checkpoint(sensitive_cm3(), root / "cm3.safetensors")
+    recipe = write_recipe(root / "px2.yaml", checkpoint, tiny_data, PX2_STEPS)
+    recipe.write_text(recipe.read_text().replace("steps:", "target: drive-px2-dgpu\nsteps:", 1))
+    main([str(recipe), "--out", str(root)])
+    return root / "px2"
+
+
+def test_the_per_tensor_stand_in_the_report_quotes_is_recomputed(
+    px2_sensitive: Path, tiny_data: Path
+) -> None:
+    """The per-tensor-weights stand-in's agreement in the report, recomputed here: the
+    checkpoint's network fused and traced, its biases corrected for per-tensor weights on the
+    calibration frames the report names, run with the written ranges on the eval frames,
+    against the PyTorch network's labels."""
+    report = json.loads((px2_sensitive / "report.json").read_text())
+    checks = next(s for s in report["steps"] if s["name"] == "quantize")["checks"]
+    per_tensor = checks["layer_program_int8"]["per_tensor_weights"]
+    ranges = {}
+    for line in (px2_sensitive / "network.ranges").read_text().splitlines():
+        name, _, value = line.rpartition(":")
+        ranges[name] = float(value)
+    by_rel = {f.rel: f for f in scan_kamino(tiny_data).frames}
+    size = load_program(px2_sensitive).shapes["input"][1:]
+    _, calibration, _ = load_frames([by_rel[r] for r in checks["calibration"]["frames"]], size)
+    _, images, _ = load_frames([by_rel[r] for r in report["data"]["eval_frames"]], size)
+    network = load_checkpoint(report["model"]["checkpoint"]).model.eval()
+    x = normalise_batch(images)
+    with torch.inference_mode():
+        reference = network(torch.from_numpy(x)).argmax(1).numpy()
+    fuse_model(network)
+    traced = trace_program(network, size)
+    agreement = {}
+    for grid in ("per_tensor", "per_channel"):
+        corrected, _ = correct_biases(traced, normalise_batch(calibration), grid)
+        labels = run(corrected, x, Int8(ranges, grid))["labels"].reshape(reference.shape)
+        agreement[grid] = float((labels == reference).mean())
+    assert per_tensor["frames"] == len(images)
+    assert per_tensor["pixel_agreement"] == pytest.approx(agreement["per_tensor"], abs=1e-6)
+    # the two grids label this network differently (measured 67.7 against 60.4 %: random
+    # weights, int8 flips many labels either way), so the check tells them apart
+    assert abs(agreement["per_tensor"] - agreement["per_channel"]) > 0.01, agreement
 
 
 def test_measured_ranges_cover_the_calibration_values() -> None:
