@@ -181,6 +181,23 @@ def mean_iou(matrix: np.ndarray) -> float:
     return float(np.mean([diagonal[i] / union[i] for i in np.flatnonzero(truth)]))
 
 
+def all_zeros_copy(source: Path, target: Path) -> Path:
+    """``source``'s graph with class 0's classifier bias raised by 1e4, so it labels every pixel
+    0: a deliberately lossy artefact whose scores against a reference are known in advance."""
+    import onnx
+    from onnx import numpy_helper
+
+    graph = onnx.load(str(source))
+    classifier = [n for n in graph.graph.node if n.op_type == "Conv"][-1]
+    bias = next(i for i in graph.graph.initializer if i.name == classifier.input[2])
+    values = numpy_helper.to_array(bias).copy()
+    values[0] += 1e4
+    bias.CopyFrom(numpy_helper.from_array(values, bias.name))
+    target.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(graph, str(target))
+    return target
+
+
 def write_recipe(path: Path, checkpoint: Path, data: Path, steps: str, extra: str = "") -> Path:
     """A recipe YAML with tiny latency settings, for tests."""
     path.write_text(

@@ -14,15 +14,18 @@ from pathlib import Path
 
 import numpy as np
 import onnx
+import onnxruntime as ort
 import pytest
-from conftest import write_recipe
+import torch
+from conftest import all_zeros_copy, confusion, mean_iou, write_recipe
 from onnx import TensorProto, helper
 
 from cmsnet_export.bench import bench, random_input
 from cmsnet_export.check import REFERENCE, agreement_report, check
+from cmsnet_export.checkpoint import load_checkpoint
 from cmsnet_export.cli import main
 from cmsnet_export.data import resolve_data
-from cmsnet_export.data.kamino import load_frames
+from cmsnet_export.data.kamino import load_frames, normalise_batch
 from cmsnet_export.data.labelme import CLASSES
 from cmsnet_export.errors import CmsnetError
 from cmsnet_export.pipeline.facts import environment
@@ -276,6 +279,41 @@ def test_robustness_curves(
     assert "<svg" in html and 'src="http' not in html
     with pytest.raises(CmsnetError, match="levels must lie in 0–1"):
         robustness(artefact, tiny_checkpoint, tiny_data, levels=[0, 2])
+
+
+def test_robustness_scores_a_lossy_artefact_against_the_reference(
+    artefact: Path, tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    """On an artefact labelling every pixel 0, one fogged level's drop and agreement are the
+    ones computed here (torch and ONNX Runtime on the same fog): an exact export, with drop ≈ 0
+    and agreement ≈ 1, could not tell a flipped sign or a self-comparison from the truth."""
+    zeros = all_zeros_copy(artefact, tmp_path / "zeros" / "model.onnx")
+    level = 1.0
+    robustness(zeros, tiny_checkpoint, tiny_data, frames=2, levels=[level], impairments=["fog"],
+               out_dir=tmp_path / "rob", threads=1)  # fmt: skip
+    result = json.loads((tmp_path / "rob" / "robustness.json").read_text())
+    (row,) = result["curves"]["fog"]
+    assert row["level"] == level
+    by_rel = {f.rel: f for f in resolve_data(tiny_data).frames}
+    _, images, truth = load_frames([by_rel[r] for r in result["frames"]], (65, 97))
+    x = normalise_batch(fog(images, level))
+    with torch.inference_mode():
+        reference = load_checkpoint(tiny_checkpoint).model.eval()(torch.from_numpy(x)).argmax(1)
+    reference = reference.numpy()
+    session = ort.InferenceSession(str(zeros), providers=["CPUExecutionProvider"])
+    name = session.get_inputs()[0].name
+    labels = np.concatenate([session.run(None, {name: x[i : i + 1]})[0] for i in range(len(x))])
+    assert labels.shape == reference.shape and not labels.any()  # every pixel 0, as built
+    share = float(np.mean(labels == reference))
+    assert 0.05 < share < 0.95  # the reference is not one class under this fog
+    k = len(CLASSES)
+    ref_miou = mean_iou(confusion(truth, reference, k))
+    art_miou = mean_iou(confusion(truth, labels, k))
+    assert row["reference_miou"] == pytest.approx(ref_miou, abs=1e-12)
+    assert row["artifact_miou"] == pytest.approx(art_miou, abs=1e-12)
+    assert row["drop_pp"] == pytest.approx(100 * (ref_miou - art_miou), abs=1e-9)
+    assert row["drop_pp"] > 1  # the lossy file loses accuracy, so the sign is tested
+    assert row["agreement"] == pytest.approx(share, abs=1e-12)
 
 
 def test_runtime_that_cannot_load_the_artefact_fails_the_check(

@@ -4,6 +4,7 @@ bytes, verifiable reports, untrusted checkpoints, and a recipe loader that never
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import queue
@@ -253,6 +254,16 @@ def test_second_writer_fails_clearly_while_first_runs(
     assert not (out / "locked").exists()
 
 
+def _written_hashes(folder: Path) -> dict[str, str]:
+    """The sha256 of each file a run left in ``folder``, hashed here from the bytes on disk, but
+    the report.* files (they carry the date, the timings and the run's duration)."""
+    return {
+        p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.iterdir())
+        if p.is_file() and not p.name.startswith("report.")
+    }
+
+
 def test_same_recipe_twice_gives_same_bytes_and_numbers(
     tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
 ) -> None:
@@ -262,7 +273,10 @@ def test_same_recipe_twice_gives_same_bytes_and_numbers(
         main([str(recipe), "--out", str(tmp_path / run)])
         reports.append(json.loads((tmp_path / run / "repro" / "report.json").read_text()))
     a, b = reports
-    assert a["artifact_sha256"] == b["artifact_sha256"]
+    written = [_written_hashes(tmp_path / run / "repro") for run in ("a", "b")]
+    assert "model.onnx" in written[0] and written[0] == written[1]
+    for report, files in zip(reports, written, strict=True):
+        assert report["artifact_sha256"] == files[report["artifact"]]  # the bytes it names
     assert a["accuracy"]["artifact"] == b["accuracy"]["artifact"]
     assert a["data"]["eval_frames"] == b["data"]["eval_frames"]
     assert a["environment"]["packages"]["torch"] and a["recipe"]["seed"] == 0

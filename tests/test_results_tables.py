@@ -12,10 +12,9 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
-
-from cmsnet_export.report.format import pct_interval, pp_interval
 
 REPO = Path(__file__).resolve().parent.parent
 SCRIPT = REPO / "benchmarks" / "results.py"
@@ -54,6 +53,25 @@ def test_the_tables_in_the_tree_match_the_committed_reports() -> None:
     assert done.returncode == 0, done.stderr
 
 
+def _expected_cells(report: dict[str, Any]) -> list[str]:
+    """The drop, agreement and latency cells, written here from report.json's raw numbers rather
+    than by the package's formatters (which make the tables): a signed drop with a real minus
+    (U+2212), bounds low then high, and the artefact's batch-1 latency before PyTorch's."""
+    acc = report["accuracy"]
+    drop_low, drop_high = acc["intervals"]["miou_drop_pp"]
+    drop = f"{acc['miou_drop_pp']:+.2f} pp [{drop_low:+.2f}, {drop_high:+.2f}]"
+    agree_low, agree_high = acc["intervals"]["pixel_agreement"]
+    agreement = (
+        f"{100 * acc['pixel_agreement']:.2f} % [{100 * agree_low:.2f}, {100 * agree_high:.2f}]"
+    )
+    art, ref = (report["latency"][who]["1"] for who in ("artifact", "reference"))
+    latency = (
+        f"{art['mean_ms']:.1f} ± {art['std_pct']:.0f} % / "
+        f"{ref['mean_ms']:.1f} ± {ref['std_pct']:.0f} %"
+    )
+    return [drop.replace("-", "\u2212"), agreement, latency]
+
+
 def test_each_row_shows_its_reports_figures() -> None:
     readme = (REPO / "README.md").read_text(encoding="utf-8")
     full = (REPO / "docs" / "results.md").read_text(encoding="utf-8")
@@ -62,11 +80,10 @@ def test_each_row_shows_its_reports_figures() -> None:
     for path in paths:
         report = json.loads(path.read_text(encoding="utf-8"))
         acc, env = report["accuracy"], report["environment"]
-        iv = acc.get("intervals") or {}
         for text in (readme, full):
             row = _row(text, report["name"])
-            assert pp_interval(acc["miou_drop_pp"], iv.get("miou_drop_pp")) in row
-            assert pct_interval(acc["pixel_agreement"], iv.get("pixel_agreement")) in row
+            for cell in _expected_cells(report):
+                assert cell in row, (cell, row)
             assert f"×{report['speedup']:.2f}" in row
             assert f"{env['cpu']} ({env['isa']['class']}, {env['threads']} threads)" in row
             assert f"{len(report['data']['eval_frames'])} {report['data']['eval_split']}" in row

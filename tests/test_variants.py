@@ -8,10 +8,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import onnx
+import pytest
 import torch
-from conftest import write_recipe
+from conftest import all_zeros_copy, write_recipe
 
+from cmsnet_export.data import normalise_batch
 from cmsnet_export.steps import STEPS
 from cmsnet_export.variants import RecipeVariants
 
@@ -53,4 +56,14 @@ def test_forks_own_their_model_and_folder_and_are_measured_together(
         val = v.score({"exact": path}, "val", threads=1)
         assert val["reference"].frames == len(v.base.data.split("val"))
         assert val["exact"].agreement is not None and val["exact"].agreement > 0.999
+        # a file labelling every pixel 0 agrees with PyTorch where PyTorch labels 0: an exact
+        # file's > 0.999 would also hold were a variant scored against itself, this would not
+        zeros = all_zeros_copy(path, v.work / "zeros" / "model.onnx")
+        lossy = v.score({"zeros": zeros}, "val", threads=1)["zeros"].agreement
+        _, images, _ = v.base.load(v.base.data.split("val"))
+        with torch.inference_mode():
+            logits = v.base.reference.eval()(torch.from_numpy(normalise_batch(images)))
+        share = float(np.mean(logits.argmax(1).numpy() == 0))
+        assert 0.05 < share < 0.95  # the reference labels more than one class
+        assert lossy == pytest.approx(share, abs=1e-12)
     assert not v.work.exists()  # the scratch folder goes with the block
