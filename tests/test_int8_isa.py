@@ -60,10 +60,39 @@ def _checks(folder: Path) -> dict:
     return next(s for s in report["steps"] if s["name"] == "quantize")["checks"]
 
 
+def _weight_dqs(model: onnx.ModelProto) -> dict[str, onnx.NodeProto]:
+    """Each conv whose weight is a ``DequantizeLinear`` of an int8 initializer, by node name,
+    with that DQ: read here from the graph, not by the package's ``int8_convs``."""
+    int8 = {i.name for i in model.graph.initializer if i.data_type == onnx.TensorProto.INT8}
+    producer = {o: n for n in model.graph.node for o in n.output}
+    found = {}
+    for node in model.graph.node:
+        dq = producer.get(node.input[1]) if node.op_type == "Conv" else None
+        if dq is not None and dq.op_type == "DequantizeLinear" and dq.input[0] in int8:
+            found[node.name] = dq
+    return found
+
+
+def _arithmetic_rechecked(built: dict[str, Path], name: str) -> dict:
+    """The report's ``int8_arithmetic`` once it and the metadata's ``exact_there`` agree with the
+    exactness check (proved against plain-loop integer references in test_exactness.py) run here
+    on the written file and an eval frame normalised here, not the calibration frame it used."""
+    path = built[name] / "model.int8.onnx"
+    _, images, _ = load_frames(scan_kamino(built["data"]).split("test")[:1], QUARTER)
+    x = np.ascontiguousarray((images.astype(np.float32) / 127.5 - 1.0).transpose(0, 3, 1, 2))
+    fresh = check_int8_exactness(path, {"image": x}, threads=1)
+    arithmetic = _checks(built[name])["int8_arithmetic"]
+    metadata = read_metadata(path)
+    assert metadata is not None and metadata.int8 is not None
+    assert fresh["exact"] == arithmetic["exact"] == metadata.int8.exact_there, (fresh, arithmetic)
+    assert fresh["convs"] == arithmetic["convs"] == len(_weight_dqs(onnx.load(str(path))))
+    return arithmetic
+
+
 def test_default_int8_computes_its_qdq_graph_on_this_cpu(built: dict[str, Path]) -> None:
     """Fails with 8-bit weights on an AVX2 CPU (measured on an AMD EPYC: 35 of 54 convs off by
     up to 113 steps at full size), passes with the 7-bit default on any x86-64 CPU."""
-    arithmetic = _checks(built["default"])["int8_arithmetic"]
+    arithmetic = _arithmetic_rechecked(built, "default")
     assert arithmetic["weight_bits"] == 7 and arithmetic["convs"] > 30
     assert arithmetic["exact"], arithmetic["off_convs"]
     assert arithmetic["worst_lsb"] <= 1
@@ -83,7 +112,7 @@ def test_8bit_weights_are_exact_only_with_vnni(built: dict[str, Path]) -> None:
     assert metadata.int8.exact_on == "vnni" and metadata.int8.weight_bits == 8
     isa = cpu_isa()["class"]
     if isa in ("vnni", "amx"):
-        assert arithmetic["exact"], arithmetic["off_convs"]
+        assert _arithmetic_rechecked(built, "w8")["exact"], arithmetic["off_convs"]
     elif isa in ("avx2", "avx512"):
         # the saturation the check exists for: large steps, not a rounding tie
         assert not arithmetic["exact"] and arithmetic["worst_lsb"] > 4
@@ -92,22 +121,29 @@ def test_8bit_weights_are_exact_only_with_vnni(built: dict[str, Path]) -> None:
 
 
 def test_exactness_check_reads_the_graph_it_runs(built: dict[str, Path]) -> None:
-    """The check recomputes what the file stores: its 7-bit weights equal onnxruntime's rounding
-    of the float graph's weights on the 7-bit grid."""
+    """Every int8 conv's stored weight, read here from the initializers, is the float graph's
+    weight rounded to the nearest step of its DQ scale on the 7-bit grid; the check reads those
+    very integers and scales, and the quantizer's ``WeightGrid`` (the grid bias correction, SQNR
+    and QAT assume) stores the same integers onnxruntime wrote."""
     int8 = onnx.load(str(built["default"] / "model.int8.onnx"))
-    fp32 = {i.name: i for i in onnx.load(str(built["default"] / "model.onnx")).graph.initializer}
-    grid = WeightGrid(7)
-    checked = 0
-    for conv in int8_convs(int8)[:5]:
-        node = next(n for n in int8.graph.node if n.name == conv.node)
-        dq = next(n for n in int8.graph.node if n.output[0] == node.input[1])
-        name = dq.input[0].removesuffix("_quantized")
-        if name not in fp32:
-            continue  # bias-corrected or renamed by pre-processing
-        q, _, _ = grid.quantize(onnx.numpy_helper.to_array(fp32[name]))
-        assert (q == conv.weight).all()
-        checked += 1
-    assert checked
+    fp32 = onnx.load(str(built["default"] / "model.onnx")).graph.initializer
+    floats = {i.name: onnx.numpy_helper.to_array(i).astype(np.float64) for i in fp32}
+    inits = {i.name: onnx.numpy_helper.to_array(i) for i in int8.graph.initializer}
+    read = {c.node: c for c in int8_convs(int8)}
+    dqs = _weight_dqs(int8)
+    assert len(dqs) > 30 and set(dqs) == set(read)
+    others = [n for n in int8.graph.node if n.op_type == "Conv" and n.name not in dqs]
+    assert len(others) <= 2 and all(inits[n.input[1]].dtype == np.float32 for n in others)
+    for node, dq in dqs.items():
+        w_q, scale = inits[dq.input[0]], inits[dq.input[1]].astype(np.float64)
+        assert len(dq.input) < 3 or not inits[dq.input[2]].any(), node  # symmetric
+        w = floats[dq.input[0].removesuffix("_quantized")]  # every int8 conv's is found
+        step = scale.reshape(-1, *[1] * (w.ndim - 1))
+        assert int(np.abs(w_q).max()) <= 64, node
+        # half a step, plus the 1e-6 step measured on ties onnxruntime divides in float32
+        assert (np.abs(w_q * step - w) <= step * (0.5 + 1e-5)).all(), node
+        assert np.array_equal(read[node].weight, w_q) and np.allclose(read[node].w_scale, scale)
+        assert np.array_equal(WeightGrid(7).quantize(w.astype(np.float32))[0], w_q), node
 
 
 def test_int8_activations_with_8bit_weights_are_exact_anywhere(
@@ -117,7 +153,7 @@ def test_int8_activations_with_8bit_weights_are_exact_anywhere(
     weights compute their QDQ graph on this CPU, the metadata says any CPU will, and no warning."""
     from cmsnet_export import runtimes
 
-    arithmetic = _checks(built["s8w8"])["int8_arithmetic"]
+    arithmetic = _arithmetic_rechecked(built, "s8w8")
     assert arithmetic["weight_bits"] == 8 and arithmetic["convs"] > 30
     assert arithmetic["exact"], arithmetic["off_convs"]
     path = built["s8w8"] / "model.int8.onnx"

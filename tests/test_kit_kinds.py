@@ -164,6 +164,9 @@ def test_tensorrt10_kit_deploys_the_qdq_artefact_with_int8_and_fp16(
         assert "expected_fp32" not in frame  # the board builds from the artefact itself
     labels = _ort_labels(folder / "model.int8.onnx", images, as_engine=True)
     assert len(np.unique(labels)) >= 2
+    # on every frame the engine labels pixels otherwise than ONNX Runtime's fused int8 kernels
+    # (measured: 1498 and 1011 of 6305), so a kit holding the latter's labels fails below
+    assert (labels != _ort_labels(folder / "model.int8.onnx", images)).any(axis=(1, 2)).all()
     assert np.array_equal(_expected(kit, manifest), labels)
     script, readme = (kit / "run.sh").read_text(), (kit / "README.md").read_text()
     assert "--onnx=model.int8.onnx" in script and "--int8 --fp16" in script

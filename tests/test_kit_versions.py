@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 import test_targets
 from conftest import run_kit_sh, write_builder_results
+from test_end_to_end import _read_cache_independently
 
 from cmsnet_export.deploy.ingest import (
     builder_results,
@@ -100,6 +101,16 @@ def _edit_board(kit: Path, key: str, value: str | None) -> None:
 # --- the kit: one version, its cache written once under that version's header -----------------
 
 
+def _assert_the_artefacts_table_under(cache: Path, artefact: Path, header: str) -> None:
+    """``cache`` parsed here as TensorRT's format is documented (not by the kit's reader): the
+    artefact folder's tensor→scale table, no line more, under ``header``."""
+    got_header, got = _read_cache_independently(cache)
+    _, want = _read_cache_independently(artefact / "calibration.cache")
+    assert got_header == header
+    assert got == want and len(cache.read_text().splitlines()) == len(got) + 1
+    assert len(got) > 10 and all(0 < v < np.inf for v in got.values())
+
+
 def test_kit_records_its_version_and_the_cache_header_of_that_version(
     kits: dict[str, Path], px2_runs: dict[str, Path], tmp_path: Path
 ) -> None:
@@ -109,10 +120,15 @@ def test_kit_records_its_version_and_the_cache_header_of_that_version(
     assert manifest["tensorrt"]["calibrator"] == "EntropyCalibration2"
     assert manifest["deployed"]["cache_header"] == "TRT-5105-EntropyCalibration2"
     assert {"model.onnx", "calibration.cache"} <= set(manifest["files"])
+    _assert_the_artefacts_table_under(
+        kits["5.1.5"] / "calibration.cache", px2_runs["dgpu"], "TRT-5105-EntropyCalibration2"
+    )
     # before 5.1 the calibrator is IInt8EntropyCalibrator's, and that trtexec has no --calibOut
     older = read_manifest(kits["5.0.2"])
     assert older["deployed"]["cache_header"] == "TRT-5002-EntropyCalibration"
-    assert (kits["5.0.2"] / "calibration.cache").read_text().startswith("TRT-5002-Entropy")
+    _assert_the_artefacts_table_under(
+        kits["5.0.2"] / "calibration.cache", px2_runs["dgpu"], "TRT-5002-EntropyCalibration"
+    )
     assert older["calibration"]["written_cache"] is None
     assert "--engine=results/model.engine" in (kits["5.0.2"] / "run.sh").read_text()
     # without a cache the board needs the same major.minor only
@@ -249,13 +265,14 @@ def test_run_sh_reads_the_version_from_each_source(kits: dict[str, Path], tmp_pa
 
 
 def test_the_cache_trtexec_reads_is_the_kits_byte_for_byte(
-    kits: dict[str, Path], tmp_path: Path
+    kits: dict[str, Path], px2_runs: dict[str, Path], tmp_path: Path
 ) -> None:
     kit = _copy(kits["5.1.5"], tmp_path)
     given = tmp_path / "given.cache"
     result = run_kit_sh(kit, FAKE_TRTEXEC_RECORD_CALIB=str(given))
     assert result.returncode == 0, result.stderr
     assert given.read_bytes() == (kit / "calibration.cache").read_bytes()
+    _assert_the_artefacts_table_under(given, px2_runs["dgpu"], "TRT-5105-EntropyCalibration2")
     command = (kit / "results" / "command.txt").read_text()
     assert "--calib=calibration.cache" in command and "--calibOut=" in command
     assert not (kit / "results" / "calibration.cache").exists()
