@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 from collections.abc import Callable
+from html.parser import HTMLParser
 from pathlib import Path
 
 import numpy as np
@@ -196,6 +197,41 @@ def all_zeros_copy(source: Path, target: Path) -> Path:
     target.parent.mkdir(parents=True, exist_ok=True)
     onnx.save(graph, str(target))
     return target
+
+
+class _Tables(HTMLParser):
+    """Every <table>'s rows as lists of cell texts (th and td alike), entities decoded."""
+
+    def __init__(self) -> None:
+        super().__init__(convert_charrefs=True)
+        self.tables: list[list[list[str]]] = []
+        self._cell: list[str] | None = None
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        if tag == "table":
+            self.tables.append([])
+        elif tag == "tr" and self.tables:
+            self.tables[-1].append([])
+        elif tag in ("td", "th"):
+            self._cell = []
+
+    def handle_endtag(self, tag: str) -> None:
+        if tag in ("td", "th") and self._cell is not None:
+            self.tables[-1][-1].append("".join(self._cell))
+            self._cell = None
+
+    def handle_data(self, data: str) -> None:
+        if self._cell is not None:
+            self._cell.append(data)
+
+
+def html_table(page: str, header: list[str]) -> list[list[str]]:
+    """The body rows of the page's one table whose header row is ``header``, parsed here with
+    the standard library, so a test reads the cells a browser shows and not the writer's lists."""
+    parser = _Tables()
+    parser.feed(page)
+    (rows,) = [t[1:] for t in parser.tables if t and t[0] == header]
+    return rows
 
 
 def write_recipe(path: Path, checkpoint: Path, data: Path, steps: str, extra: str = "") -> Path:

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from conftest import html_table
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -18,6 +19,7 @@ from cmsnet_export.cli import main
 from cmsnet_export.errors import CmsnetError
 from cmsnet_export.latency import stats
 from cmsnet_export.report.compare import Constraints, compare, mark_pareto
+from cmsnet_export.report.format import COMPARE_HEADER
 
 RUNTIME = "onnxruntime 1.32.0 CPUExecutionProvider"
 
@@ -299,18 +301,31 @@ def test_bench_json_matched_by_sha256_replaces_latency(tmp_path: Path) -> None:
         compare([*paths, benches[0], fake_bench(tmp_path, "again", "sha-int8", fps=44)])
 
 
+def _expected_cells(fps: float, drop_pp: float) -> list[str]:
+    """A fake_report's comparison cells from the params to the speedup, from its inputs alone:
+    batch-4 FPS is 1.5× batch 1, the timed runs spread ±1 % (std 1.0 %), the speedup fps / 10,
+    the worst condition night at twice the drop."""
+    return [
+        "CM3", "fuse_bn → export → quantize", "int8", "2,144,586", "0.188",
+        f"{8_000_000 / 2**20:.1f}", f"{60 - drop_pp:.2f}", f"+{drop_pp:.2f} pp",
+        f"night +{2 * drop_pp:.2f} pp", f"{fps:.1f}", f"{1.5 * fps:.1f}", "1.0",
+        f"×{fps / 10:.2f}",
+    ]  # fmt: skip
+
+
 def test_markdown_and_html_outputs(tmp_path: Path) -> None:
-    write(
-        tmp_path,
-        fake_report("a", fps=100, drop_pp=2.0),
-        fake_report("b", fps=80, drop_pp=0.5),
-    )
+    variants = {"a": (100.0, 2.0), "b": (80.0, 0.5)}  # name: (fps, drop_pp)
+    write(tmp_path, *(fake_report(n, fps=f, drop_pp=d) for n, (f, d) in variants.items()))
     md, page = tmp_path / "cmp.md", tmp_path / "cmp.html"
     main(["compare", str(tmp_path), "--max-miou-drop", "1", "--md", str(md), "--html", str(page)])
     text = md.read_text()
-    assert "| b | CM3 | fuse_bn → export → quantize | int8 |" in text
     assert "- **a**: fails --max-miou-drop 1" in text
     html = page.read_text()
+    cells = {name: _expected_cells(*inputs) for name, inputs in variants.items()}
+    for name, want in cells.items():
+        assert f"| {name} | {' | '.join(want)} |" in text
+    rows = html_table(html, COMPARE_HEADER)
+    assert {r[0]: r[1:-2] for r in rows} == cells
     assert html.startswith("<!DOCTYPE html>") and "<svg" in html
     assert 'class="best pareto"' in html
     for external in ('src="http', 'href="http', "url(http", "@import"):

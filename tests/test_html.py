@@ -14,13 +14,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import write_recipe
+from conftest import html_table, write_recipe
 
 from cmsnet_export.cli import main
 from cmsnet_export.report import plots
 from cmsnet_export.report.html import render_html
 
-STEPS = "  - remove: {softmax: argmax, dropout: true}\n  - fuse_bn: {}\n  - export: {opset: 17}\n"
+#: the low-res output is lossy (labels move at class boundaries), so the artefact's columns
+#: differ from the reference's and a table reading the wrong one shows
+STEPS = (
+    "  - remove: {softmax: argmax, dropout: true, final_upsample: low_res}\n"
+    "  - fuse_bn: {}\n  - export: {opset: 17}\n"
+)
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 # no network: keep Chromium from trying to reach anything (updates, sync, QUIC probes)
 CHROMIUM_FLAGS = [
@@ -67,6 +72,51 @@ def test_report_html_is_self_contained(folder: Path) -> None:
     # nothing fetched from outside: no remote href/src, CSS url() only to in-page ids
     assert not re.search(r'(href|src)="(https?:)?//|url\((?!#)|@import', html)
     assert "Examples" in html and "disagreement" in html
+
+
+def _pct(x: float | None) -> str:
+    """A 0–1 fraction as the page writes it (two decimals, no sign), "–" when absent."""
+    return "–" if x is None else f"{100 * x:.2f}"
+
+
+def _pp(x: float, bounds: list[float] | None) -> str:
+    """A drop in pp with its sign (a real minus) and its interval, as the page writes it."""
+
+    def signed(v: float) -> str:
+        return f"{v:+.2f}".replace("-", "−")
+
+    return f"{signed(x)} pp" + (
+        "" if bounds is None else f" [{signed(bounds[0])}, {signed(bounds[1])}]"
+    )
+
+
+def test_report_html_tables_hold_the_report_json_numbers(folder: Path) -> None:
+    """Every cell of the per-class and per-condition tables, parsed from the page, is the raw
+    number in report.json formatted here: a column reading the wrong field shows."""
+    page = (folder / "report.html").read_text()
+    acc = json.loads((folder / "report.json").read_text())["accuracy"]
+    ref, art = acc["reference"], acc["artifact"]
+    classes = html_table(
+        page, ["class", "reference IoU", "artefact IoU", "reference acc", "pixels"]
+    )
+    assert classes == [
+        [name, _pct(r["iou"]), _pct(art["per_class"][name]["iou"]), _pct(r["acc"]),
+         f"{r['pixels']:,}"]
+        for name, r in ref["per_class"].items()
+    ]  # fmt: skip
+    assert any(row[1] != row[2] for row in classes)  # else a column swap would not show
+    intervals = acc["intervals"]
+    header = ["condition", "frames", "sequences", "reference", "artifact", "drop",
+              "pixel agreement %", "classes counted"]  # fmt: skip
+    conditions = html_table(page, header)
+    assert conditions == [
+        [tag, str(r["frames"]), str(intervals["units_per_condition"][tag]), _pct(r["miou"]),
+         _pct(art["per_condition"][tag]["miou"]),
+         _pp(acc["per_condition_drop_pp"][tag], intervals["per_condition_drop_pp"].get(tag)),
+         _pct(acc["per_condition_agreement"][tag]), ", ".join(r["classes_counted"])]
+        for tag, r in ref["per_condition"].items()
+    ]  # fmt: skip
+    assert len(classes) == 10 and any(row[3] != row[4] for row in conditions)
 
 
 def test_report_html_renders_in_chromium(folder: Path, tmp_path: Path) -> None:

@@ -242,3 +242,29 @@ def test_a_network_saved_in_two_processes_is_one_file(tmp_path: Path) -> None:
         subprocess.run([sys.executable, "-c", script, str(path)], check=True, timeout=120)
         digests.add(hashlib.sha256(path.read_bytes()).hexdigest())
     assert len(digests) == 1
+
+
+@pytest.mark.parametrize("dilation", ["keras", "deeplab"])
+@pytest.mark.parametrize("padding", ["tensorflow", "symmetric"])
+def test_cm0_converted_to_os16_computes_exactly_what_cm3_does(padding: str, dilation: str) -> None:
+    """CM0's weights in a CM3 built in the same graph mode are the reference: the conversion
+    must give its TF-padded convs (block 6 regains its stride, block 13's kept pad is scaled
+    for OS16) what the builder gives them. Even sides, so TensorFlow's pads are asymmetric."""
+    from cmsnet_export.steps.output_stride import convert
+
+    size = (64, 96)
+    torch.manual_seed(0)
+    cm0 = build("CM0", input_size=size, padding=padding, dilation=dilation)
+    for m in cm0.modules():  # BN that is not the identity, so every layer's output counts
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.normal_(0, 0.1)
+            m.running_var.uniform_(0.5, 1.5)
+            m.weight.data.uniform_(0.5, 1.5)
+    cm3 = build("CM3", input_size=size, padding=padding, dilation=dilation)
+    cm3.load_state_dict(cm0.state_dict())
+    convert(cm0, 16)
+    x = torch.randn(1, 3, *size)
+    with torch.no_grad():
+        got, want = cm0.eval().logits(x), cm3.eval().logits(x)
+    assert got.shape == want.shape
+    assert torch.equal(got, want)

@@ -441,6 +441,55 @@ def test_a_diverging_finetune_with_keep_best_keeps_the_weights_it_started_from(
         np.testing.assert_array_equal(value, weights[1][name], err_msg=name)
 
 
+def _kl_per_frame(teacher: np.ndarray, student: np.ndarray) -> float:
+    """Mean over frames of the mean per-pixel KL(teacher ‖ student) at T = 1, in NumPy: the
+    test's own measure of how close a written file is to its teacher."""
+
+    def log_softmax(z: np.ndarray) -> np.ndarray:
+        z = z.astype(np.float64) - z.max(axis=1, keepdims=True)
+        return z - np.log(np.exp(z).sum(axis=1, keepdims=True))
+
+    t, s = log_softmax(teacher), log_softmax(student)
+    return float((np.exp(t) * (t - s)).sum(axis=1).mean(axis=(1, 2)).mean())
+
+
+def test_keep_best_ships_the_epoch_of_lowest_val_kl(
+    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+) -> None:
+    """Three one-step epochs at an lr where val KL falls, then rises again (the last epoch is
+    not the best): the written file, scored here on the report's val frames against the
+    teacher, is as close to it as the reported kept epoch, and that epoch is the argmin."""
+    from cmsnet_export.checkpoint import load_checkpoint
+
+    steps = (
+        "  - remove: {softmax: logits, final_upsample: low_res, dropout: true}\n"
+        "  - prune: {ratio: 0.3, importance: bn_scale}\n"
+        "  - finetune: {epochs: 3, lr: 0.0005, keep_best: true, batch_size: 2, crop: null, "
+        "frames: {count: 2}, val: {split: val, count: 2}}\n"
+        "  - export: {opset: 17}\n"
+    )
+    main([str(write_recipe(tmp_path / "best.yaml", tiny_checkpoint, tiny_data, steps)),
+          "--out", str(tmp_path / "out")])  # fmt: skip
+    folder = tmp_path / "out" / "best"
+    report = json.loads((folder / "report.json").read_text())
+    tuned = next(s for s in report["steps"] if s["name"] == "finetune")["checks"]
+    kl = [row["kl"] for row in tuned["val"]]
+    assert [row["epoch"] for row in tuned["val"]] == [0, 1, 2, 3]
+    best = int(np.argmin(kl))
+    # the setup must hold a worse epoch after the best, better than epoch 0, or no bug shows
+    assert 0 < best < 3 and kl[best] < kl[3] < kl[0], kl
+    assert tuned["kept_epoch"] == best
+    by_rel = {f.rel: f for f in scan_kamino(tiny_data).split("val")}
+    _, images, _ = load_frames([by_rel[rel] for rel in tuned["val_frames"]], TINY_INPUT)
+    x = normalise_batch(images)
+    with torch.no_grad():
+        teacher = load_checkpoint(tiny_checkpoint).model.eval().logits(torch.from_numpy(x))
+    session = ort.InferenceSession(str(folder / "model.onnx"), providers=["CPUExecutionProvider"])
+    written = np.concatenate([session.run(None, {"image": x[i : i + 1]})[0] for i in range(len(x))])
+    assert written.shape == teacher.shape
+    assert _kl_per_frame(teacher.numpy(), written) == pytest.approx(kl[best], rel=1e-4, abs=1e-6)
+
+
 def _finetuned(
     recipe: Path, tmp_path: Path, teacher_seed: int | None, blank_labels: bool
 ) -> dict[str, np.ndarray]:

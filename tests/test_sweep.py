@@ -171,6 +171,13 @@ def test_the_shared_export_is_built_once(first, setup) -> None:
     logs = (setup["out"] / "sweep-three" / "logs").glob("*.log")
     exported = sum(len(re.findall(r"step 3/\d: export", log.read_text())) for log in logs)
     assert exported == 1
+    # on disk: the export's files were last written before any build began (a build that
+    # re-exported, logging nothing, would rewrite them while it runs)
+    builds = [p["start"] for v in summary["variants"] for p in v["phases"] if p["phase"] == "build"]
+    files = _export_files(setup["out"], export["key"])
+    assert len(builds) == 3 and "model.onnx" in files
+    for name, (_, mtime_ns) in files.items():
+        assert mtime_ns / 1e9 < min(builds), name
     reports = [
         json.loads((setup["out"] / n / "report.json").read_text())
         for n in ("tiny_fp32", "tiny_int8")
@@ -179,6 +186,12 @@ def test_the_shared_export_is_built_once(first, setup) -> None:
     graphs = [_graph(setup["out"] / n / "model.onnx") for n in ("tiny_fp32", "tiny_int8")]
     assert graphs[0] == graphs[1]  # the same export (each file's metadata names its own recipe)
     assert all(any("shared FP32 export" in n for n in r["notes"]) for r in reports)
+
+
+def _export_files(out: Path, key: str) -> dict[str, tuple[int, int]]:
+    """Each file of the shared export's folder: its inode and mtime (ns), as the filesystem says."""
+    folder = out / ".sweep" / "exports" / key
+    return {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in folder.iterdir()}
 
 
 def _graph(path: Path) -> bytes:
@@ -208,6 +221,8 @@ def test_timing_never_overlaps_other_work(first) -> None:
 def test_a_rerun_skips_finished_variants(first, setup) -> None:
     out = setup["out"]
     before = {n: (out / n / "report.json").stat().st_mtime_ns for n in ("tiny_fp32", "tiny_int8")}
+    (key,) = [e["key"] for e in first[1]["exports"]]
+    export_before = _export_files(out, key)
     code, summary = _sweep(setup["sweep"], out)
     variants = _variants(summary)
     assert code == 1 and variants["tiny_impossible"]["status"] == "failed"
@@ -215,6 +230,9 @@ def test_a_rerun_skips_finished_variants(first, setup) -> None:
         assert variants[name]["status"] == "skipped" and not variants[name]["phases"]
         assert (out / name / "report.json").stat().st_mtime_ns == mtime
     assert [e["status"] for e in summary["exports"]] == ["cached"]
+    # the failed variant was built again from the cached export, which no one rewrote
+    assert len(variants["tiny_impossible"]["phases"]) == 1
+    assert _export_files(out, key) == export_before
 
 
 def test_a_killed_sweep_resumes(cluster: str, first, setup) -> None:
