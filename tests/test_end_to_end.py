@@ -28,8 +28,10 @@ from conftest import confusion, mean_iou, sensitive_cm3, write_recipe
 from cmsnet_export.checkpoint import load_checkpoint, save_checkpoint
 from cmsnet_export.cli import main
 from cmsnet_export.data.kamino import load_frames, normalise_batch, scan_kamino
+from cmsnet_export.quantization.tensorrt_standin import stand_in
 from cmsnet_export.report.compare import Constraints, compare
 from cmsnet_export.report.format import pp_interval, signed
+from cmsnet_export.verify import verify
 
 HAS_OPENVINO = importlib.util.find_spec("openvino") is not None
 SIZE = (65, 97)  # conftest's TINY_INPUT, the sensitive CM3's input
@@ -126,11 +128,30 @@ def test_fp16_and_tensorrt_artefacts_keep_their_files(runs) -> None:
 
 @pytest.mark.parametrize("name", list(STEPS))
 def test_verify_passes_on_each_artefact(
-    name: str, runs, capsys: pytest.CaptureFixture[str]
+    name: str, runs, tiny_data: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    folder, _ = runs[name]
+    """verify's mIoU is the written file's on the report's verification frames, recomputed here
+    in a plain ONNX Runtime session against the frames' ground truth; the report's record is
+    that figure too. The TensorRT Q/DQ file is scored as the engine computes it (docs: FP16
+    float layers), by the stand-in tests/test_tensorrt_standin.py checks against NumPy, op by op."""
+    folder, report = runs[name]
+    record = report["verification"]
+    by_rel = {f.rel: f for f in scan_kamino(tiny_data).frames}
+    _, images, truth = load_frames([by_rel[r] for r in record["frames"]], SIZE)
+    artefact = folder / report["artifact"]
+    if name == "trt":
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+        engine = stand_in(onnx.load(str(artefact)), fp16=True).SerializeToString()
+        labels = _labels(engine, images, options)
+    else:
+        labels = _labels(artefact, images)
+    k = len(report["accuracy"]["bootstrap"]["classes"])
+    ours = mean_iou(confusion(truth, labels, k))
     main(["verify", str(folder)])
-    assert "verified" in capsys.readouterr().err
+    assert f"mIoU {100 * ours:.2f} % on {len(images)} frames" in capsys.readouterr().err
+    assert verify(folder)["miou_measured"] == pytest.approx(ours, abs=1e-12)
+    assert record["miou"] == pytest.approx(ours, abs=1e-12)
 
 
 def test_compare_reads_the_real_reports(runs, capsys: pytest.CaptureFixture[str]) -> None:
@@ -199,9 +220,12 @@ def test_the_condition_bound_on_the_real_reports(runs) -> None:
     assert decided  # a pair within 2 pp of the 5 % line may fall either way; the others may not
 
 
-def _labels(path: Path, images: np.ndarray) -> np.ndarray:
+def _labels(
+    path: Path | bytes, images: np.ndarray, options: ort.SessionOptions | None = None
+) -> np.ndarray:
     """ONNX Runtime's labels of a float-input graph on camera frames, frame by frame."""
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    graph = path if isinstance(path, bytes) else str(path)
+    session = ort.InferenceSession(graph, options, providers=["CPUExecutionProvider"])
     return np.concatenate(
         [session.run(None, {"image": normalise_batch(im[None])})[0] for im in images]
     )

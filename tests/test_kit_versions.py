@@ -385,6 +385,11 @@ def test_round_trip_and_each_way_ingest_refuses(
         lambda k: _edit_board(k, "model_sha256", "0" * 64),
         r"board\.txt: the board built from a model\.onnx of sha256 0{64}, the kit's is [0-9a-f]{64}",
     )
+    refused(
+        lambda k: _edit_board(k, "cache_sha256", "0" * 64),
+        r"board\.txt: the board built from a calibration\.cache of sha256 0{64}, the kit's is "
+        r"[0-9a-f]{64}",
+    )
     refused(lambda k: _edit_board(k, "trtexec_status", "1"), "trtexec_status 1, 0 expected")
     refused(lambda k: (k / "results" / "trtexec.log").unlink(), r"trtexec\.log is missing")
     refused(lambda k: (k / "results" / "board.txt").unlink(), r"board\.txt is missing")

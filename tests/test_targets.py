@@ -7,8 +7,10 @@ writes trtexec's documented output formats with ONNX Runtime computing the netwo
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 import warnings
@@ -39,6 +41,8 @@ from cmsnet_export.recipe import load_recipe
 from cmsnet_export.report.compare import Constraints, compare
 
 FAKE_TRTEXEC = Path(__file__).with_name("fake_trtexec.py")
+#: labels the fake board changes in each output when a test asks it to disagree
+FLIPS = 50
 EXPORT_ONLY = "  - remove: {softmax: argmax, dropout: true}\n  - fuse_bn: {}\n  - export: {}\n"
 REPO = Path(__file__).resolve().parents[1]
 
@@ -104,18 +108,20 @@ def test_every_target_form_gives_the_opset17_labels(
             assert model.graph.input[0].type.tensor_type.shape.dim[0].dim_value == 1
             steps = json.loads((path.parent / "steps.json").read_text())
             proof = next(s for s in steps if s["name"] == "export")["checks"]["legacy_form"]
-            assert proof["artefact_labels_identical"] == 1.0
-            assert proof["logit_labels_identical"] == 1.0
-            assert proof["max_abs_logit_diff"] < 1e-4
-            # recomputed here from the two written graphs on the frames the proof names: the
-            # logits their ArgMax reads
+            # the export step's record, recomputed here from the two written graphs on the frames
+            # the proof names: the logits their ArgMax reads, and the labels they give
             by_rel = {f.rel: f for f in scan_kamino(tiny_data).frames}
             _, images, _ = load_frames([by_rel[r] for r in proof["frames"]], TINY_INPUT)
             shown = prepare_input(images, InputSpec.of("float_nchw"))
-            ours = _run(_logits_graph(path, tmp_path / f"{name}.onnx"), shown) - _run(
-                _logits_graph(forms["onnxruntime-cpu"], tmp_path / "standard.onnx"), shown
-            )
-            assert len(proof["frames"]) >= 2 and 0 < float(np.abs(ours).max()) < 1e-4
+            legacy = _run(_logits_graph(path, tmp_path / f"{name}.onnx"), shown)
+            standard = _run(_logits_graph(forms["onnxruntime-cpu"], tmp_path / "std.onnx"), shown)
+            ours = float(np.abs(legacy - standard).max())
+            assert len(proof["frames"]) >= 2 and 0 < ours < 1e-4
+            assert proof["max_abs_logit_diff"] == pytest.approx(ours, rel=1e-2, abs=1e-7)
+            same = float((legacy.argmax(axis=1) == standard.argmax(axis=1)).mean())
+            assert proof["logit_labels_identical"] == same == 1.0
+            same = float((_run(path, shown) == standard.argmax(axis=1)).mean())
+            assert proof["artefact_labels_identical"] == same == 1.0
         else:
             assert "Resize" in ops
 
@@ -340,12 +346,18 @@ def test_conformance_refuses_each_unsupported_kind_and_names_the_node(
     assert all(f["source"] for f in findings)  # every rule says where it is written
 
 
+def _save_unsupported(kind: str, path: Path) -> str:
+    """Write UNSUPPORTED's ``kind`` graph at ``path``; the node TensorRT 5 would not import."""
+    model, node, _ = UNSUPPORTED[kind]
+    onnx.save(model, str(path))
+    return node
+
+
 def test_check_target_cli_names_the_node(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    model, node, _ = UNSUPPORTED["clip_inputs"]
     path = tmp_path / "clip.onnx"
-    onnx.save(model, str(path))
+    node = _save_unsupported("clip_inputs", path)
     with pytest.raises(SystemExit) as exc:
         main(["check", str(path), "--target", "drive-px2-igpu"])
     assert exc.value.code == 1
@@ -413,6 +425,43 @@ def test_refused_precision_or_setting_is_one_line(
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith(f"error: {recipe}: ")
     assert message in err
+    assert not (tmp_path / "out").exists()
+
+
+def _one_error_line(err: str) -> str:
+    """The CLI's error line, checked to be the only one."""
+    errors = [line for line in err.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1, err
+    return errors[0]
+
+
+def test_a_recipe_whose_file_would_not_import_publishes_nothing(
+    tiny_checkpoint: Path,
+    tiny_data: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The run's own conformance gate (docs/targets.md: a run fails, nothing published, if its
+    file would not import), with the check the pipeline calls made to find a Clip TensorRT 5
+    cannot import: exit 2, one line naming the file, and no output folder, whole or half."""
+    clip = tmp_path / "clip.onnx"
+    node = _save_unsupported("clip_inputs", clip)
+    checked: list[str] = []
+
+    def failing(path: Path, target: object) -> dict[str, object]:
+        checked.append(Path(path).name)
+        return conformance(clip, "drive-px2-dgpu")
+
+    monkeypatch.setattr("cmsnet_export.pipeline.facts.conformance", failing)
+    recipe = write_recipe(tmp_path / "r.yaml", tiny_checkpoint, tiny_data, EXPORT_ONLY)
+    _with_target(recipe, "tensorrt-8.6")
+    with pytest.raises(SystemExit) as exc:
+        main([str(recipe), "--out", str(tmp_path / "out")])
+    assert exc.value.code == 2 and checked == ["model.onnx"]
+    line = _one_error_line(capsys.readouterr().err)
+    assert line.startswith(f"error: {recipe}: model.onnx would not import on target ")
+    assert node in line
     assert not (tmp_path / "out").exists()
 
 
@@ -528,10 +577,54 @@ def test_tensorrt86_kit_round_trip_and_compare(
     (row,) = result["rows"]
     assert row["fps_1"] == pytest.approx(fps) and "tensorrt-8.6" in row["measured_on"]
     assert result["decision"]["best"] == "trt"
-    # a board that labels some pixels otherwise: the agreement says so
-    _run_sh(kit, "8.6", FAKE_TRTEXEC_FLIP="50")
+    # a board that labels some pixels otherwise: fake_trtexec turns the first FLIPS labels of
+    # each output into (label + 1) mod 10, never the label itself, so FLIPS of each frame's
+    # 65 × 97 pixels disagree, on every frame and overall
+    _run_sh(kit, "8.6", FAKE_TRTEXEC_FLIP=str(FLIPS))
     flipped, _ = ingest(kit, tmp_path / "flipped.json")
-    assert flipped["labels"]["agreement"] < 1.0
+    share = 1 - FLIPS / (TINY_INPUT[0] * TINY_INPUT[1])
+    labels = flipped["labels"]
+    assert labels["agreement"] == pytest.approx(share, abs=1e-12)
+    assert labels["min_frame_agreement"] == pytest.approx(share, abs=1e-12)
+    assert [f["agreement"] for f in labels["frames"]] == pytest.approx([share] * 3, abs=1e-12)
+
+
+def _with_an_expand(path: Path) -> str:
+    """The network at ``path`` with an identity Expand (opset 9; onnx-tensorrt 5 has no importer
+    for it) on its input, the file otherwise as written (its metadata included); the node."""
+    model = onnx.load(str(path))
+    source, expanded = model.graph.input[0].name, "expanded_input"
+    for node in model.graph.node:
+        node.input[:] = [expanded if name == source else name for name in node.input]
+    model.graph.initializer.append(_const("ones", [1, 1, 1, 1], np.int64))
+    model.graph.node.insert(
+        0, helper.make_node("Expand", [source, "ones"], [expanded], name="the_expand")
+    )
+    onnx.save(model, str(path))
+    return "the_expand"
+
+
+def test_kit_refuses_a_board_file_that_would_not_import(
+    px2_runs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """make_kit's own conformance gate: the dGPU folder with the file the board builds from
+    (model.onnx) given a node TensorRT 5 cannot import, and its sha256 in report.json updated so
+    that only the gate can refuse it: one line naming the file, and no kit folder."""
+    folder = Path(shutil.copytree(px2_runs["dgpu"], tmp_path / "dgpu"))
+    node = _with_an_expand(folder / "model.onnx")
+    assert not conformance(folder / "model.onnx", "drive-px2-dgpu")["passed"]
+    report = json.loads((folder / "report.json").read_text())
+    assert report["artifact"] != "model.onnx"  # the INT8 stand-in: its sha256 is unchanged
+    digest = hashlib.sha256((folder / "model.onnx").read_bytes()).hexdigest()
+    report["files"]["model.onnx"]["sha256"] = digest
+    (folder / "report.json").write_text(json.dumps(report))
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        main(["kit", str(folder), "--out", str(tmp_path / "kit"), "--via", "trtexec"])
+    assert exc.value.code == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert "model.onnx would not import on target drive-px2-dgpu" in line and node in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dgpu"]  # no kit, no temporary one
 
 
 def test_ingest_of_an_unfinished_run_is_one_clear_error(
