@@ -2,30 +2,43 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
+import runpy
 import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import onnx
+import onnxruntime as ort
 import pytest
 from conftest import shipped_cm3_at, write_recipe
 
 from cmsnet_export.cli import main
 from cmsnet_export.data import load_frames, normalise_batch, scan_kamino
+from cmsnet_export.runtimes import OrtPredictor
 
 REPO = Path(__file__).parents[1]
 #: kernels ONNX Runtime's CPU optimiser puts in place of an FP32 graph's nodes (NCHWc layout;
 #: at the tiny size one Resize is profiled as "Upsample", the class that implements it)
 ORT_FUSED = {"FusedConv", "ReorderInput", "ReorderOutput", "FusedGemm", "Upsample"}
 EXACT = "  - remove: {softmax: argmax, dropout: true}\n  - fuse_bn: {}\n  - export: {opset: 17}\n"
+#: after a ``python -c`` prelude: the benchmark script given next, run as if started itself
+RUN_SCRIPT = (
+    "import runpy, sys; sys.argv = sys.argv[1:]; runpy.run_path(sys.argv[0], run_name='__main__')"
+)
 
 
-def _script(name: str, *args: str) -> subprocess.CompletedProcess[str]:
+def _script(name: str, *args: str, prelude: str = "") -> subprocess.CompletedProcess[str]:
+    """A benchmark script in its own process; ``prelude``: Python run in that process first."""
+    script = str(REPO / "benchmarks" / name)
+    command = [sys.executable, "-c", f"{prelude}\n{RUN_SCRIPT}"] if prelude else [sys.executable]
     return subprocess.run(
-        [sys.executable, str(REPO / "benchmarks" / name), *args],
+        [*command, script, *args],
         capture_output=True,
         text=True,
         env={**os.environ, "CMSNET_QUIET": "1"},
@@ -36,19 +49,41 @@ def _script(name: str, *args: str) -> subprocess.CompletedProcess[str]:
     )
 
 
+def _keeping_scratch(folder: Path) -> str:
+    """A prelude that makes RecipeVariants' scratch folder in ``folder`` and leaves it there:
+    the files a benchmark built and scored, for a test to run itself."""
+    return (
+        "import contextlib, tempfile, types; import cmsnet_export.variants as v\n"
+        "v.tempfile = types.SimpleNamespace(TemporaryDirectory=lambda prefix: "
+        f"contextlib.nullcontext(tempfile.mkdtemp(prefix=prefix, dir={str(folder)!r})))"
+    )
+
+
+def _labels(path: Path, images: np.ndarray) -> np.ndarray:
+    """``path``'s labels for ``images`` in a plain ONNX Runtime session, one frame at a time."""
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    name, batch = session.get_inputs()[0].name, normalise_batch(images)
+    return np.concatenate(
+        [session.run(None, {name: batch[i : i + 1]})[0] for i in range(len(batch))]
+    )
+
+
 def test_quantization_benchmark_builds_the_rows_it_is_given(
     tiny_data: Path, tmp_path: Path
 ) -> None:
     steps = EXACT + "  - quantize: {calibration: {frames: 4, method: minmax}}\n"
     # the trained CM3 (an untrained network labels every pixel one class, which every variant
     # then matches: the rows could not differ)
-    checkpoint = shipped_cm3_at((121, 193), tmp_path)
+    size = (121, 193)
+    checkpoint = shipped_cm3_at(size, tmp_path)
     recipe = write_recipe(tmp_path / "q.yaml", checkpoint, tiny_data, steps)
-    out = tmp_path / "rows.json"
+    out, scratch = tmp_path / "rows.json", tmp_path / "scratch"
+    scratch.mkdir()
     variants = {"8 frames": {"calibration": {"frames": 8}}, "head int8": {"float_head": False}}
     done = _script(
         "quantization.py", str(recipe), "--variants", json.dumps(variants),
         "--iterations", "2", "--threads", "1", "--json", str(out),
+        prelude=_keeping_scratch(scratch),
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     rows = json.loads(out.read_text())["rows"]
@@ -78,6 +113,16 @@ def test_quantization_benchmark_builds_the_rows_it_is_given(
             ),
             abs=1e-9,
         )
+    # the lossy row's agreement on each split, recomputed: the file it built against the FP32
+    # export, both run here on that split's frames (the recipe scores on every test frame)
+    (work,) = scratch.iterdir()
+    (head_int8,) = (work / "head int8").glob("*.onnx")
+    fp32 = work / "fp32" / "model.onnx"
+    for split in ("val", "test"):
+        _, images, _ = load_frames(scan_kamino(tiny_data).split(split), size)
+        agreement = float(np.mean(_labels(head_int8, images) == _labels(fp32, images)))
+        assert 0 < agreement < 1  # lossy: a row scored against itself would read 1
+        assert rows["head int8"][split]["pixel_agreement"] == pytest.approx(agreement, abs=1e-12)
 
 
 def _fp32_run(checkpoint: Path, data: Path, folder: Path) -> tuple[Path, Path]:
@@ -87,19 +132,52 @@ def _fp32_run(checkpoint: Path, data: Path, folder: Path) -> tuple[Path, Path]:
     return recipe, folder / "fp32" / "model.onnx"
 
 
+def _logging_runs(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """The folder of each file an :class:`OrtPredictor` runs, call by call, in order: what a
+    timing loop ran when, which its statistics cannot show."""
+    calls: list[str] = []
+    init, raw = OrtPredictor.__init__, OrtPredictor.raw
+
+    def logged_init(self: OrtPredictor, path: Path, *args: Any, **kwargs: Any) -> None:
+        init(self, path, *args, **kwargs)
+        self.logged_as = Path(path).parent.name  # type: ignore[attr-defined]
+
+    def logged_raw(self: OrtPredictor, batch: np.ndarray) -> np.ndarray:
+        calls.append(self.logged_as)  # type: ignore[attr-defined]
+        return raw(self, batch)
+
+    monkeypatch.setattr(OrtPredictor, "__init__", logged_init)
+    monkeypatch.setattr(OrtPredictor, "raw", logged_raw)
+    return calls
+
+
 def test_side_by_side_times_artefacts_in_one_loop(
-    tiny_checkpoint: Path, tiny_data: Path, tmp_path: Path
+    tiny_checkpoint: Path,
+    tiny_data: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     _, first = _fp32_run(tiny_checkpoint, tiny_data, tmp_path)
     twin = tmp_path / "twin" / "model.onnx"
     twin.parent.mkdir()
     shutil.copy(first, twin)
     out = tmp_path / "side.json"
-    done = _script(
-        "side_by_side.py", str(first), str(twin), "--iterations", "60", "--threads", "1",
+    # in this process, so that every run of either file is logged
+    calls, iterations = _logging_runs(monkeypatch), 60
+    script = str(REPO / "benchmarks" / "side_by_side.py")
+    monkeypatch.setenv("CMSNET_QUIET", "1")
+    monkeypatch.setattr(sys, "argv", [
+        script, str(first), str(twin), "--iterations", str(iterations), "--threads", "1",
         "--json", str(out), "--profile", "7",
-    )  # fmt: skip
-    assert done.returncode == 0, done.stderr
+    ])  # fmt: skip
+    capsys.readouterr()
+    runpy.run_path(script, run_name="__main__")
+    stdout = capsys.readouterr().out
+    # the files alternate: neither runs half its timed runs in a row, as one of two files timed
+    # after the other would
+    assert calls.count("fp32") >= iterations and calls.count("twin") >= iterations
+    assert max(len(list(run)) for _, run in itertools.groupby(calls)) < iterations // 2
     timed = json.loads(out.read_text())["onnxruntime"]
     assert list(timed) == ["fp32/model.onnx", "twin/model.onnx"]
     assert timed["fp32/model.onnx"]["vs_first"] == 1.0
@@ -109,7 +187,7 @@ def test_side_by_side_times_artefacts_in_one_loop(
     low, high = ratio["interval"]
     assert 0 < low <= ratio["vs_first"] <= high
     row = f"| ×{ratio['vs_first']:.2f} [{low:.2f}, {high:.2f}] |"
-    (twin_row,) = [ln for ln in done.stdout.splitlines() if ln.startswith("| twin/model.onnx |")]
+    (twin_row,) = [ln for ln in stdout.splitlines() if ln.startswith("| twin/model.onnx |")]
     assert twin_row.endswith(row)
     # where the time goes: by the op types ONNX Runtime ran, which for an FP32 file are its own
     # graph's (the same file twice: the same ops); the head's resize and argmax among them

@@ -328,9 +328,11 @@ steps:
     prune = next(s for s in report["steps"] if s["name"] == "prune")["checks"]
     widths = {name: w["after"] for name, w in prune["channels"].items()}
     assert all(w < prune["channels"][n]["before"] for n, w in widths.items())
-    # the artefact holds the widths the report gives: output channels of its dense convs
+    # the artefact holds each width where the report puts it: in the group's conv (the export
+    # keeps the module's name on its weight) and, for an expansion, in the depthwise conv it feeds
     graph = onnx.load(str(folder / "model.onnx")).graph
-    out_channels = sorted(
-        {int(i.dims[0]) for i in graph.initializer if len(i.dims) == 4 and i.dims[1] != 1}
-    )
-    assert set(widths.values()) <= set(out_channels)
+    conv_weights = {n.input[1] for n in graph.node if n.op_type == "Conv"}
+    out_channels = {i.name: int(i.dims[0]) for i in graph.initializer if i.name in conv_weights}
+    for name, width in widths.items():
+        for layer in {name, name.replace(".conv.0.0", ".conv.1.0")}:
+            assert out_channels[f"model.{layer}.weight"] == width, layer
