@@ -7,6 +7,7 @@ the real Kamino frames are read in place through the ``kamino_root`` fixtures (n
 from __future__ import annotations
 
 import base64
+import io
 import json
 import logging
 from pathlib import Path
@@ -16,6 +17,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from PIL import Image, ImageDraw
 
 from cmsnet_export.data import (
     CLASS_IDS,
@@ -182,6 +184,17 @@ def test_polygons_outside_the_image_are_fine(tmp_path: Path) -> None:
     assert (label[40:] == CLASS_IDS["road"]).all() and (label[:40] == 0).all()
 
 
+def test_fractional_triangle_fills_exactly_the_hand_rasterised_pixels(tmp_path: Path) -> None:
+    """Rectangles on integer corners cannot tell rounding from truncation nor a filled polygon
+    from its bounding box: a triangle with fractional vertices, counted pixel by pixel, can."""
+    # vertices round to (10, 10), (30, 10), (10, 30): the pixels with x, y >= 10 and x + y <= 40
+    triangle = np.array([[10.4, 9.6], [29.6, 10.4], [9.6, 30.4]])
+    label = read_labelme(frame_file(tmp_path / "f.json", [("car-0", triangle)])).label
+    y, x = np.mgrid[:H, :W]
+    inside = (x >= 10) & (y >= 10) & (x + y <= 40)
+    np.testing.assert_array_equal(label, np.where(inside, CLASS_IDS["car"], 0))
+
+
 # ------------------------------------------------------------------------------------------
 # corrupt inputs
 
@@ -292,6 +305,18 @@ def test_load_frames_and_resizing(tmp_path: Path) -> None:
     assert full_image.shape == (H, W, 3)
 
 
+def test_resized_labels_are_nearest_neighbour_class_ids(tmp_path: Path) -> None:
+    """Road (1) beside bicycle (9): any blending would invent ids between them (bus, cone…);
+    at twice the size nearest neighbour is each source pixel repeated 2×2."""
+    shapes = [("bike-0", rect(20, 10, 50, 40)), ("road", rect(0, 30, W - 1, H - 1))]
+    frame_file(tmp_path / "off-road" / "day" / "x" / "seqa001_000000.json", shapes)
+    (frame,) = scan_kamino(tmp_path).frames
+    _, label = load_frame(frame, (2 * H, 2 * W))
+    source = read_labelme(frame.path).label
+    assert set(np.unique(source)) == {0, CLASS_IDS["road"], CLASS_IDS["bicycle"]}
+    np.testing.assert_array_equal(label, source.repeat(2, axis=0).repeat(2, axis=1))
+
+
 def test_normalise() -> None:
     img = np.zeros((4, 5, 3), np.uint8)
     img[0, 0] = 255
@@ -309,6 +334,18 @@ def test_normalise() -> None:
 # the real Kamino frames
 
 
+def _decoded_by_pil(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A Kamino file decoded without the reader: the embedded JPEG by PIL, and the polygons
+    filled by PIL in file order (road first, then the car on it: the converter's order here)."""
+    doc = json.loads(path.read_text())
+    image_pil = np.asarray(Image.open(io.BytesIO(base64.b64decode(doc["imageData"]))))
+    canvas = Image.new("L", (image_pil.shape[1], image_pil.shape[0]), 0)
+    for shape in doc["shapes"]:
+        cls = CLASS_IDS[shape["label"].split("-")[0]]
+        ImageDraw.Draw(canvas).polygon([tuple(p) for p in shape["points"]], fill=cls)
+    return image_pil.astype(np.int16), np.asarray(canvas)
+
+
 def test_real_kamino_frames(kamino_root: Path) -> None:
     data = scan_kamino(kamino_root)
     assert len(data.frames) == 2
@@ -324,6 +361,10 @@ def test_real_kamino_frames(kamino_root: Path) -> None:
         assert decoded.image.shape == (1208, 1920, 3)  # 1920×1208 (W×H)
         road_share = (decoded.label == CLASS_IDS["road"]).mean()
         assert 0.05 < road_share < 0.7
+        image_pil, label_pil = _decoded_by_pil(frame.path)
+        # libjpeg builds may round a few values apart; a flip or a channel swap moves every pixel
+        assert np.abs(decoded.image.astype(np.int16) - image_pil).mean() < 0.5
+        assert (decoded.label != label_pil).mean() < 0.001  # edge pixels only
     assert data.counts()["tag"] == {"day": 2, "unpaved": 2}
 
 
