@@ -4,17 +4,27 @@ Nothing else would notice if it stopped: here the package is always importable, 
 ``cmsnet_export`` in bench.py would pass every other test. The file is therefore copied into an
 empty folder and run by a Python that cannot import the package, and its import statements are
 read: none names the package, and the only relative one is the guarded import of the error type,
-whose fallback defines that name in the file itself.
+whose fallback defines that name in the file itself. What it writes alone is checked too: the
+statistics of each batch, recomputed by the standard library from the runs it lists.
 """
 
 from __future__ import annotations
 
 import ast
+import json
 import shutil
 import site
+import statistics
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+from onnx import TensorProto, helper, numpy_helper
+
+from cmsnet_export.bench import stats
 
 BENCH = Path(__file__).resolve().parents[1] / "cmsnet_export" / "bench.py"
 #: bench.py's one relative import: the CLI's error type, which its ImportError fallback defines.
@@ -77,3 +87,65 @@ def test_bench_imports_nothing_from_the_package() -> None:
     assert isinstance(handler.type, ast.Name) and handler.type.id == "ImportError"
     defined = {n.name for n in handler.body if isinstance(n, ast.ClassDef)}
     assert defined == {GUARDED[1]}
+
+
+def _expected(samples: list[float], batch: int) -> dict[str, float]:
+    """The thesis's statistics from the raw runs by the standard library, not NumPy as bench.py
+    computes them: sample std (n − 1), percentiles interpolated linearly between order statistics."""
+    mean, cuts = statistics.fmean(samples), statistics.quantiles(samples, n=100, method="inclusive")
+    std = statistics.stdev(samples)
+    return {
+        "iterations": len(samples),
+        "mean_ms": mean,
+        "std_ms": std,
+        "std_pct": 100 * std / mean,
+        "min_ms": min(samples),
+        "p50_ms": cuts[49],
+        "p90_ms": cuts[89],
+        "p99_ms": cuts[98],
+        "max_ms": max(samples),
+        "fps": 1000 * batch / mean,
+    }
+
+
+def test_the_statistics_are_those_of_the_runs() -> None:
+    """Skewed runs, batch 4: the mean, the n − 1 std, each percentile and the FPS."""
+    runs = [4.0, 1.0, 3.0, 2.0, 10.0, 2.5, 1.5]
+    got = stats(runs, 4, "onnxruntime", 1)
+    assert {k: got[k] for k in _expected(runs, 4)} == pytest.approx(_expected(runs, 4), rel=1e-12)
+    assert got["samples_ms"] == runs
+
+
+def test_the_bench_file_holds_the_statistics_of_its_own_runs(tmp_path: Path) -> None:
+    """bench.py run alone on a MatMul writes, per batch, statistics that are those of the runs
+    it lists (rounded to the µs, hence the tolerances), and as many runs as asked."""
+    weight = numpy_helper.from_array(np.ones((256, 256), np.float32), "w")
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["x", "w"], ["y"])],
+        "matmul",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 256, 256])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 256, 256])],
+        [weight],
+    )
+    onnx.save(
+        helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), tmp_path / "m.onnx"
+    )
+    shutil.copy(BENCH, tmp_path / "bench.py")
+    args = ("--iterations", "9", "--warmup", "1", "--no-stop", "--batches", "1", "--threads", "1")
+    done = _alone(tmp_path, "bench.py", "m.onnx", *args, "--out", "r.json")
+    assert done.returncode == 0, done.stderr
+    got = json.loads((tmp_path / "r.json").read_text())["latency"]["1"]
+    runs = got["samples_ms"]
+    expected = _expected(runs, 1)
+    assert len(runs) == 9 and got["timing"]["runs"] == 9
+    # a run rounded by ≤ 0.5 µs moves every ms statistic by < 1 µs, so FPS by < 1 µs/mean and
+    # std/mean by < 1 µs/mean · (1 + std/mean): however skewed the runs on a loaded machine
+    share = 1e-3 / expected["mean_ms"]
+    ratio = 1 + expected["std_ms"] / expected["mean_ms"]
+    tolerance = dict.fromkeys(expected, 1e-3) | {
+        "std_pct": 100 * share * ratio,
+        "fps": share * got["fps"],
+    }
+    for key, value in expected.items():
+        assert got[key] == pytest.approx(value, abs=tolerance[key]), key
+    assert got["timing"]["estimate"] == pytest.approx(statistics.median(runs), abs=1e-3)

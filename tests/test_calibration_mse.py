@@ -125,11 +125,24 @@ def test_tensorrts_symmetric_range_is_far_below_the_extreme(tmp_path: Path) -> N
     assert full > 1.2 * errors.min()
 
 
+def _amax_and_extreme(tmp_path: Path, calibration: dict[str, str]) -> tuple[float, float]:
+    """TensorRT's amax of ``t`` (the outlier case above) under ``calibration``, and max |t|."""
+    path, model, images, x = _case(tmp_path, 128, 4, 2, seed=0)
+    config = QuantizeConfig.model_validate({"target": "tensorrt", "calibration": calibration})
+    amax = tensor_amax(path, FrameReader(model, images), config.calibration, tmp_path)
+    return amax["t"], float(np.abs(x).max())
+
+
 def test_minmax_is_what_the_mse_search_is_measured_against(tmp_path: Path) -> None:
     """The same tensor under ``method: minmax`` keeps the extremes: so the ranges above are
     the search's, not the calibrator's."""
-    path, model, images, x = _case(tmp_path, 128, 4, 2, seed=0)
-    config = QuantizeConfig.model_validate({"target": "tensorrt"})
-    assert config.calibration.method == "minmax"
-    amax = tensor_amax(path, FrameReader(model, images), config.calibration, tmp_path)
-    assert abs(amax["t"] - float(np.abs(x).max())) <= 1e-4 * float(np.abs(x).max())
+    amax, extreme = _amax_and_extreme(tmp_path, {})
+    assert abs(amax - extreme) <= 1e-4 * extreme
+
+
+def test_the_entropy_range_clips_the_outliers(tmp_path: Path) -> None:
+    """``method: entropy`` with onnxruntime's default histogram (128 bins for 128 quantized
+    bins) silently returns min–max; with 1024 bins its KL search clips the 8 outliers, down to
+    no less than 1/8 of the extreme (measured: 0.14 of it)."""
+    amax, extreme = _amax_and_extreme(tmp_path, {"method": "entropy"})
+    assert extreme / 8 <= amax <= extreme / 2, (amax, extreme)

@@ -5,8 +5,12 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import numpy as np
+import onnxruntime as ort
 import pytest
+import torch
 from conftest import TINY_INPUT
+from onnx import numpy_helper
 
 from cmsnet_export import conv_latency
 from cmsnet_export.conv_latency import ConvShape, ConvTimer
@@ -57,3 +61,23 @@ def test_a_graph_ort_does_not_fuse_is_refused(monkeypatch: pytest.MonkeyPatch) -
     monkeypatch.setattr(conv_latency, "_qdq_conv", unfused)
     with pytest.raises(RuntimeError, match="expected one QLinearConv per run"):
         ConvTimer(runs=2, warmup_s=0.0)(NARROW)
+
+
+def test_the_timed_graph_computes_the_conv_at_its_shape() -> None:
+    """The graph timed for a grouped conv with stride, padding and dilation differing between
+    height and width computes that conv: ONNX Runtime's uint8 output is torch's conv2d of the
+    dequantized input and weights at the shape's window, ReLU, requantized (±1 for rounding)."""
+    shape = ConvShape(8, 16, 9, 11, (3, 3), (2, 1), (1, 2), (2, 1), 4)
+    model = conv_latency._qdq_conv(shape)
+    inits = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
+    x = np.random.default_rng(2).integers(0, 256, (1, 8, 9, 11), dtype=np.uint8)
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    (got,) = session.run(None, {"x": x})
+    t = {k: torch.from_numpy(np.asarray(v).astype(np.float32)) for k, v in inits.items()}
+    x_f = (torch.from_numpy(x).float() - t["x_zero"]) * t["x_scale"]
+    w_f = t["w_q"] * t["w_scale"][:, None, None, None]
+    y = torch.nn.functional.conv2d(x_f, w_f, t["bias"], (2, 1), (1, 2), (2, 1), groups=4).relu()
+    want = torch.clamp(torch.round(y / t["y_scale"]) + t["y_zero"], 0, 255).numpy()
+    assert got.shape == want.shape == (1, 16, 4, 13)
+    assert np.abs(got.astype(np.int32) - want).max() <= 1
+    assert float((got == want).mean()) > 0.9
