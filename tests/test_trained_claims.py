@@ -12,11 +12,14 @@ import json
 from pathlib import Path
 
 import numpy as np
+import onnxruntime as ort
 import pytest
+import torch
 from conftest import shipped_cm3_at, write_recipe
 
+from cmsnet_export.checkpoint import load_checkpoint
 from cmsnet_export.cli import main
-from cmsnet_export.data.kamino import load_frames, scan_kamino
+from cmsnet_export.data.kamino import load_frames, normalise_batch, scan_kamino
 from cmsnet_export.data.synth import generate
 from cmsnet_export.robustness import robustness
 from cmsnet_export.runtimes import OrtPredictor
@@ -73,4 +76,15 @@ def test_fp16_labels_agree_with_fp32_as_the_readme_says(trained: dict[str, Path]
     assert len(np.unique(fp32)) >= 4  # a trained network: the agreement is not over one class
     report = json.loads(trained["report"].read_text())
     assert report["precision"] == "fp16"
-    assert report["accuracy"]["pixel_agreement"] >= 0.99985  # PyTorch FP32 vs the FP16 artefact
+    # the report's figure (PyTorch FP32 against the FP16 file), recomputed on its eval frames:
+    # the checkpoint's labels in torch, the file's in a plain ONNX Runtime session
+    by_rel = {f.rel: f for f in data.frames}
+    _, images, _ = load_frames([by_rel[rel] for rel in report["data"]["eval_frames"]], HALF)
+    x = normalise_batch(images)
+    with torch.inference_mode():
+        reference = load_checkpoint(trained["checkpoint"]).model.eval()(torch.from_numpy(x))
+    session = ort.InferenceSession(str(trained["fp16"]), providers=["CPUExecutionProvider"])
+    labels = np.concatenate([session.run(None, {"image": x[i : i + 1]})[0] for i in range(len(x))])
+    agreement = float(np.mean(labels.reshape(len(x), *HALF) == reference.argmax(1).numpy()))
+    assert report["accuracy"]["pixel_agreement"] == pytest.approx(agreement, abs=1e-9)
+    assert agreement >= 0.99985
