@@ -16,7 +16,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest
-from conftest import shipped_cm3_at, write_recipe
+from conftest import all_zeros_copy, shipped_cm3_at, write_recipe
 
 from cmsnet_export.cli import main
 from cmsnet_export.data import load_frames, normalise_batch, scan_kamino
@@ -203,9 +203,6 @@ def test_side_by_side_times_artefacts_in_one_loop(
 
 
 def test_the_channels_last_head_gives_the_files_labels(tiny_data: Path, tmp_path: Path) -> None:
-    import numpy as np
-    import onnxruntime as ort
-
     # the trained CM3 at the tiny frames' own size (at 65×97 it calls every pixel background):
     # its labels vary over a frame, so equal ones mean something
     _, first = _fp32_run(shipped_cm3_at((121, 193), tmp_path), tiny_data, tmp_path)
@@ -237,28 +234,16 @@ def test_the_channels_last_head_gives_the_files_labels(tiny_data: Path, tmp_path
 def test_agreement_scores_finished_files_against_the_recipe_reference(
     tiny_data: Path, tmp_path: Path
 ) -> None:
-    import numpy as np
-    import onnx
     import torch
-    from onnx import numpy_helper
 
     from cmsnet_export.checkpoint import load_checkpoint
-    from cmsnet_export.data import load_frames, normalise_batch, scan_kamino
 
     # the trained CM3 at the tiny frames' size: its labels vary (an untrained network's are one
     # class, which a file labelling every pixel 0 would match on all of them)
     size = (121, 193)
     checkpoint = shipped_cm3_at(size, tmp_path)
     recipe, exact = _fp32_run(checkpoint, tiny_data, tmp_path)
-    # the same graph with class 0's classifier bias raised: it labels every pixel 0
-    graph = onnx.load(str(exact))
-    classifier = [n for n in graph.graph.node if n.op_type == "Conv"][-1]
-    bias = next(i for i in graph.graph.initializer if i.name == classifier.input[2])
-    values = numpy_helper.to_array(bias).copy()
-    values[0] += 1e4
-    bias.CopyFrom(numpy_helper.from_array(values, bias.name))
-    (tmp_path / "zeros").mkdir()
-    onnx.save(graph, str(tmp_path / "zeros" / "model.onnx"))
+    all_zeros_copy(exact, tmp_path / "zeros" / "model.onnx")  # labels every pixel 0
     done = _script(
         "agreement.py", str(recipe), str(exact), str(tmp_path / "zeros" / "model.onnx"),
         "--splits", "test", "--threads", "1", "--misses",

@@ -27,12 +27,13 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import onnx
+import torch
 from onnx import numpy_helper
 from onnxruntime.quantization.calibrate import TensorData, load_tensors_data, save_tensors_data
 
 from ..bench import ort_session
 from ..errors import RecipeError
-from ..finetune import FinetuneOptions, finetune, held_out
+from ..finetune import FinetuneOptions, finetune, held_out, kl_to_teacher
 from .calibration import FrameReader
 from .qdq_torch import QdqNetwork, replay
 from .quantizer import QdqQuantizer
@@ -96,8 +97,8 @@ def _file_kl(quantizer: QdqQuantizer, images: np.ndarray | None, threads: int) -
     reader = FrameReader(quantizer.reference, images)
     total = 0.0
     for i in range(len(images)):
-        student, teacher = (_log_softmax(s.run(None, reader.batch(i))[0]) for s in sessions)
-        total += float((np.exp(teacher) * (teacher - student)).sum(axis=1).mean())
+        student, teacher = (torch.from_numpy(s.run(None, reader.batch(i))[0]) for s in sessions)
+        total += float(kl_to_teacher(student.double(), teacher.double()))
     return total / len(images)
 
 
@@ -112,12 +113,6 @@ def _logits_session(
     del tapped.graph.output[:]
     tapped.graph.output.append(onnx.ValueInfoProto(name=resizes[-1].input[0]))
     return ort_session(tapped.SerializeToString(), threads, ["CPUExecutionProvider"], optimization)
-
-
-def _log_softmax(x: np.ndarray) -> np.ndarray:
-    x = x.astype(np.float64)
-    x = x - x.max(axis=1, keepdims=True)
-    return x - np.log(np.exp(x).sum(axis=1, keepdims=True))
 
 
 def _with_weights(model: onnx.ModelProto, values: dict[str, np.ndarray]) -> onnx.ModelProto:
